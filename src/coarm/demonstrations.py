@@ -1,0 +1,383 @@
+"""Demonstrations: arms, tasks and labelled sets of recorded cooperative motion.
+
+A demonstration holds, for every arm, a pose channel (``(n, 7)``, position in
+metres and unit quaternion ``[w, x, y, z]``) and any number of scalar channels
+(e.g. the grasper opening angle ``grasper``), sampled at strictly increasing
+time stamps ``t`` (seconds). A :class:`Task` says which arms lead and which
+follow. A :class:`DemonstrationSet` is what :func:`coarm.fit` learns from.
+
+Validation happens here, at the boundary: once a :class:`DemonstrationSet`
+exists its data are finite, its quaternions unit and sign-continuous along each
+demonstration, and every demonstration has every channel the task needs.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import InputError
+from .geometry import POSE_CHANNELS, POSE_SIZE, make_sign_continuous
+
+#: Quaternions whose norm is within this of 1 are normalized; others are rejected.
+UNIT_TOLERANCE = 1e-3
+#: Fewest samples a demonstration may have (a DMP needs a few, a window needs w).
+MIN_SAMPLES = 10
+
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
+
+
+def _check_arm_name(name):
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise InputError(
+            f"arm name {name!r} is not valid: use letters, digits, '_' or '-', starting with a letter"
+        )
+    return name
+
+
+def _names(value):
+    if isinstance(value, str):
+        value = [v.strip() for v in value.split(",")]
+    names = tuple(value)
+    if not names or any(not n for n in names):
+        raise InputError(f"empty arm name in {value!r}")
+    return tuple(_check_arm_name(n) for n in names)
+
+
+@dataclass(frozen=True)
+class Task:
+    """Which arms lead (observed by the recognizer) and which follow (driven by coarm).
+
+    Parameters
+    ----------
+    leaders : tuple of str, or str
+        Leader arm names; a string may list several, comma-separated.
+    followers : tuple of str, or str
+        Follower arm names, likewise.
+    """
+
+    leaders: tuple = ("leader",)
+    followers: tuple = ("follower",)
+
+    def __post_init__(self):
+        object.__setattr__(self, "leaders", _names(self.leaders))
+        object.__setattr__(self, "followers", _names(self.followers))
+        both = set(self.leaders) & set(self.followers)
+        if both:
+            raise InputError(f"arm {sorted(both)[0]!r} cannot both lead and follow")
+        for group in (self.leaders, self.followers):
+            if len(set(group)) != len(group):
+                raise InputError(f"arm named twice in {','.join(group)!r}")
+
+    @property
+    def arms(self):
+        """All arm names, leaders first."""
+        return self.leaders + self.followers
+
+
+@dataclass(frozen=True, eq=False)
+class ArmTrajectory:
+    """The recorded channels of one arm in one demonstration.
+
+    Parameters
+    ----------
+    pose : ndarray, shape (n, 7)
+        ``[x, y, z, qw, qx, qy, qz]`` per sample; metres, unit quaternion.
+    scalars : dict of str to ndarray, shape (n,)
+        Scalar channels by name, e.g. ``{"grasper": ...}`` (radians for a
+        grasper angle; the unit is the recording's).
+    """
+
+    pose: np.ndarray
+    scalars: dict = field(default_factory=dict)
+
+    @property
+    def position(self):
+        """ndarray, shape (n, 3): positions in metres."""
+        return self.pose[:, :3]
+
+    @property
+    def orientation(self):
+        """ndarray, shape (n, 4): unit quaternions ``[w, x, y, z]``."""
+        return self.pose[:, 3:]
+
+
+@dataclass(frozen=True, eq=False)
+class Demonstration:
+    """One labelled demonstration of the whole cooperative task.
+
+    Parameters
+    ----------
+    label : str
+        The demonstration's name (the CSV ``demo`` column).
+    t : ndarray, shape (n,)
+        Time stamps in seconds, strictly increasing.
+    arms : dict of str to ArmTrajectory
+        Every arm's channels.
+    source : str, optional
+        File the demonstration was read from, for error messages.
+    lines : ndarray of int, shape (n,), optional
+        Line of ``source`` each sample came from (header = line 1).
+    """
+
+    label: str
+    t: np.ndarray
+    arms: dict
+    source: str | None = None
+    lines: np.ndarray | None = None
+
+    @property
+    def n_samples(self):
+        """Number of samples."""
+        return len(self.t)
+
+    @property
+    def duration(self):
+        """Duration ``tau_j`` in seconds (last time stamp minus first)."""
+        return float(self.t[-1] - self.t[0])
+
+    @property
+    def elapsed(self):
+        """ndarray, shape (n,): seconds since the first sample."""
+        return self.t - self.t[0]
+
+    @property
+    def phase(self):
+        """ndarray, shape (n,): progress ``(t - t_0) / tau`` in ``[0, 1]``."""
+        return self.elapsed / self.duration
+
+    def state(self, arm_names):
+        """Poses of several arms side by side.
+
+        Parameters
+        ----------
+        arm_names : sequence of str
+
+        Returns
+        -------
+        state : ndarray, shape (n, 7 * len(arm_names))
+        """
+        return np.concatenate([self.arms[a].pose for a in arm_names], axis=1)
+
+    def where(self, sample):
+        """Location of a sample for error messages: ``(file, line)``."""
+        if self.lines is not None:
+            return self.source, int(self.lines[sample])
+        return self.source, None
+
+    def _error(self, message, sample=None, column=None):
+        file, line = (self.source, None) if sample is None else self.where(sample)
+        if line is None and sample is not None:
+            message = f"demo {self.label!r}, sample {sample}: {message}"
+        elif line is None:
+            message = f"demo {self.label!r}: {message}"
+        return InputError(message, file=file, line=line, column=column)
+
+
+def validate_demonstration(
+    demo,
+    arm_names=None,
+    min_samples=MIN_SAMPLES,
+    unit_tolerance=UNIT_TOLERANCE,
+):
+    """Check a demonstration and return a cleaned copy.
+
+    Checks: time stamps finite and strictly increasing; every value finite;
+    shapes consistent; quaternions within ``unit_tolerance`` of unit norm (then
+    normalized) and not zero; at least ``min_samples`` samples. Quaternions are
+    made sign-continuous along the demonstration (``q`` and ``-q`` are the same
+    rotation; DMP fitting needs a continuous sign).
+
+    Parameters
+    ----------
+    demo : Demonstration
+    arm_names : sequence of str, optional
+        Arms that must be present (default: all of ``demo.arms``).
+    min_samples : int
+    unit_tolerance : float
+
+    Returns
+    -------
+    demo : Demonstration
+        A new demonstration with normalized, sign-continuous quaternions.
+
+    Raises
+    ------
+    InputError
+        Naming the file, line (or demo and sample) and column.
+    """
+    t = np.asarray(demo.t, dtype=float)
+    if t.ndim != 1:
+        raise demo._error(f"time stamps must be one-dimensional, got shape {t.shape}", column="t")
+    n = len(t)
+    bad = np.flatnonzero(~np.isfinite(t))
+    if len(bad):
+        raise demo._error(f"time stamp {t[bad[0]]!r} is not a finite number", bad[0], "t")
+    step = np.diff(t)
+    bad = np.flatnonzero(step <= 0.0)
+    if len(bad):
+        i = bad[0] + 1
+        what = "repeats" if step[bad[0]] == 0.0 else "goes back from"
+        raise demo._error(
+            f"time {t[i]!r} {what} the previous sample's {t[i - 1]!r}: time stamps must increase strictly",
+            i,
+            "t",
+        )
+    if n < min_samples:
+        raise demo._error(f"has {n} samples, fewer than the {min_samples} needed to fit it", 0 if n else None)
+    names = list(demo.arms) if arm_names is None else list(arm_names)
+    arms = {}
+    for name in names:
+        if name not in demo.arms:
+            raise demo._error(f"has no arm {name!r} (arms present: {', '.join(sorted(demo.arms))})")
+        arm = demo.arms[name]
+        pose = np.array(arm.pose, dtype=float)
+        if pose.shape != (n, POSE_SIZE):
+            raise demo._error(f"arm {name!r} pose has shape {pose.shape}, expected ({n}, 7)")
+        finite = np.isfinite(pose)
+        if not finite.all():
+            i, c = np.argwhere(~finite)[0]
+            raise demo._error(
+                f"{pose[i, c]!r} is not a finite number", i, f"{name}.{POSE_CHANNELS[c]}"
+            )
+        norm = np.linalg.norm(pose[:, 3:], axis=1)
+        off = np.abs(norm - 1.0) > unit_tolerance
+        if off.any():
+            i = int(np.flatnonzero(off)[0])
+            q = ", ".join(f"{name}.{c}" for c in POSE_CHANNELS[3:])
+            if norm[i] == 0.0:
+                why = f"quaternion ({q}) is zero: it is no rotation"
+            else:
+                why = (
+                    f"quaternion ({q}) has norm {norm[i]:.6g}, not unit within {unit_tolerance:g}; "
+                    "is the order w, x, y, z?"
+                )
+            raise demo._error(why, i, f"{name}.qw")
+        # rescale only what is measurably off unit, so unit input is kept bit for bit
+        scale = np.where(np.abs(norm - 1.0) > 1e-12, norm, 1.0)
+        pose[:, 3:] = make_sign_continuous(pose[:, 3:] / scale[:, None])
+        scalars = {}
+        for key, values in arm.scalars.items():
+            v = np.array(values, dtype=float)
+            if v.shape != (n,):
+                raise demo._error(f"channel {name}.{key} has shape {v.shape}, expected ({n},)")
+            bad = np.flatnonzero(~np.isfinite(v))
+            if len(bad):
+                raise demo._error(f"{v[bad[0]]!r} is not a finite number", bad[0], f"{name}.{key}")
+            scalars[key] = v
+        arms[name] = ArmTrajectory(pose=pose, scalars=scalars)
+    lines = None if demo.lines is None else np.asarray(demo.lines, dtype=np.int64)
+    return Demonstration(str(demo.label), t, arms, source=demo.source, lines=lines)
+
+
+class DemonstrationSet:
+    """A validated, labelled set of demonstrations of one task.
+
+    Parameters
+    ----------
+    demonstrations : sequence of Demonstration
+        At least one; labels unique.
+    task : Task, optional
+        Leader and follower arms (default: ``leader`` and ``follower``).
+    min_samples : int, optional
+        Fewest samples per demonstration.
+    unit_tolerance : float, optional
+        Allowed deviation of quaternion norms from 1 before they are rejected.
+
+    Raises
+    ------
+    InputError
+        On the first problem found, located by file, line and column where known.
+    """
+
+    def __init__(self, demonstrations, task=None, min_samples=MIN_SAMPLES, unit_tolerance=UNIT_TOLERANCE):
+        self.task = Task() if task is None else task
+        demos = list(demonstrations)
+        if not demos:
+            raise InputError("no demonstrations")
+        labels = [str(d.label) for d in demos]
+        if len(set(labels)) != len(labels):
+            dup = next(lab for lab in labels if labels.count(lab) > 1)
+            raise InputError(f"demo label {dup!r} is used twice")
+        arms = self.task.arms
+        self._demos = [
+            validate_demonstration(d, arms, min_samples=min_samples, unit_tolerance=unit_tolerance)
+            for d in demos
+        ]
+        # every demonstration must carry the same follower channels: the follower
+        # commands all of them whichever demonstration it replays
+        first = self._demos[0]
+        for d in self._demos[1:]:
+            for a in arms:
+                want, got = set(first.arms[a].scalars), set(d.arms[a].scalars)
+                if want != got:
+                    missing = sorted(want ^ got)[0]
+                    raise d._error(
+                        f"channel {a}.{missing} is in some demonstrations but not in others", column=f"{a}.{missing}"
+                    )
+
+    # -- container protocol ------------------------------------------------------------
+    def __len__(self):
+        return len(self._demos)
+
+    def __iter__(self):
+        return iter(self._demos)
+
+    def __getitem__(self, key):
+        if isinstance(key, str):
+            for d in self._demos:
+                if d.label == key:
+                    return d
+            raise KeyError(key)
+        return self._demos[key]
+
+    def __repr__(self):
+        return (
+            f"DemonstrationSet({len(self)} demos, {self.n_samples} samples, "
+            f"leaders={','.join(self.task.leaders)}, followers={','.join(self.task.followers)})"
+        )
+
+    # -- views ---------------------------------------------------------------------------
+    @property
+    def labels(self):
+        """list of str: demonstration labels, in order."""
+        return [d.label for d in self._demos]
+
+    @property
+    def durations(self):
+        """ndarray, shape (n_demos,): durations ``tau_j`` in seconds."""
+        return np.array([d.duration for d in self._demos])
+
+    @property
+    def n_samples(self):
+        """Total number of samples ``m`` over all demonstrations."""
+        return int(sum(d.n_samples for d in self._demos))
+
+    def scalar_channels(self, arm):
+        """Names of an arm's scalar channels, sorted."""
+        return sorted(self._demos[0].arms[arm].scalars)
+
+    @property
+    def sample_period(self):
+        """Median time between consecutive samples over all demonstrations, seconds."""
+        return float(np.median(np.concatenate([np.diff(d.t) for d in self._demos])))
+
+    def leader_samples(self):
+        """The sample motion matrix of the leader arms (DESIGN §4.2).
+
+        Returns
+        -------
+        states : ndarray, shape (m, 7 * n_leaders)
+            Leader states of all demonstrations, concatenated in order.
+        demo_index : ndarray of int, shape (m,)
+            Index of the demonstration each sample belongs to.
+        elapsed : ndarray, shape (m,)
+            Seconds since the start of its demonstration.
+        """
+        leaders = self.task.leaders
+        states = np.concatenate([d.state(leaders) for d in self._demos], axis=0)
+        demo_index = np.concatenate([np.full(d.n_samples, j, dtype=np.int64) for j, d in enumerate(self._demos)])
+        elapsed = np.concatenate([d.elapsed for d in self._demos])
+        return states, demo_index, elapsed

@@ -1,0 +1,370 @@
+"""CSV files of the contract (DESIGN §3): demonstration sets, leader streams, follower output.
+
+Demonstrations, one file for a whole set, one row per sample::
+
+    demo,t,leader.x,leader.y,leader.z,leader.qw,leader.qx,leader.qy,leader.qz,follower.x,...,follower.grasper
+
+Column names are ``ARM.CHANNEL``; the column order is free. Pose channels are
+``x y z qw qx qy qz`` (metres, unit quaternion scalar first); any other channel
+of an arm is a scalar channel. Columns of arms the task does not name, and
+columns without a dot other than ``demo`` and ``t``, are ignored. Rows of one
+demonstration need not be contiguous but must be in increasing ``t``.
+
+Every problem is reported as one :class:`~coarm.errors.InputError` naming the
+file, the line as an editor counts it (header = line 1) and the column.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..demonstrations import MIN_SAMPLES, UNIT_TOLERANCE, ArmTrajectory, Demonstration, DemonstrationSet, Task
+from ..errors import InputError
+from ..geometry import POSE_CHANNELS
+from .atomic import atomic_open
+
+_MISSING_WORDS = {"", "nan", "-nan", "+nan", "inf", "+inf", "-inf", "infinity", "-infinity", "+infinity", "na"}
+
+
+def _read_text(path):
+    """Whole file as text, with a clear error for anything that is not UTF-8 text."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise InputError("no such file", file=path)
+    if os.path.isdir(path):
+        raise InputError("is a folder, not a CSV file", file=path)
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except OSError as e:
+        raise InputError(f"cannot read: {e.strerror}", file=path) from None
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise InputError("is UTF-16 encoded; save it as UTF-8 (plain) CSV", file=path)
+    if b"\x00" in raw[:4096]:
+        raise InputError("is not a text file (it contains NUL bytes)", file=path)
+    try:
+        # utf-8-sig drops the byte-order mark spreadsheet programs write
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = raw[: e.start].count(b"\n") + 1
+        raise InputError(f"byte {raw[e.start]:#04x} is not UTF-8 text", file=path, line=line) from None
+
+
+def _rows(path, text):
+    """Header and data rows, each row with its line number; blank lines skipped."""
+    if not text.strip():
+        raise InputError("file is empty", file=path)
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        header = next(reader)
+        while not any(c.strip() for c in header):
+            header = next(reader)
+        header_line = reader.line_num
+        rows, lines = [], []
+        for row in reader:
+            if not row or (len(row) == 1 and not row[0].strip()):
+                continue
+            rows.append(row)
+            lines.append(reader.line_num)
+    except csv.Error as e:
+        raise InputError(f"not valid CSV: {e}", file=path, line=reader.line_num) from None
+    header = [h.strip() for h in header]
+    if len(header) == 1 and any(sep in header[0] for sep in ";\t|"):
+        sep = next(s for s in ";\t|" if s in header[0])
+        raise InputError(
+            f"is not comma-separated: the header is one column holding {sep!r}; coarm reads comma-separated CSV",
+            file=path,
+            line=header_line,
+        )
+    seen = set()
+    for h in header:
+        if h in seen and h:
+            raise InputError("column appears twice in the header", file=path, line=header_line, column=h)
+        seen.add(h)
+    for row, line in zip(rows, lines):
+        if len(row) != len(header):
+            raise InputError(
+                f"row has {len(row)} cells, the header has {len(header)}", file=path, line=line
+            )
+    return header, header_line, rows, np.asarray(lines, dtype=np.int64)
+
+
+def _arms_in_header(header):
+    """``{arm: {channel: column index}}`` for every ``ARM.CHANNEL`` column."""
+    arms = {}
+    for i, h in enumerate(header):
+        if "." in h:
+            arm, channel = h.split(".", 1)
+            arms.setdefault(arm, {})[channel] = i
+    return arms
+
+
+def _require_arm(path, header_line, arms, name):
+    if name not in arms:
+        present = ", ".join(sorted(arms)) or "none"
+        raise InputError(
+            f"no columns for arm {name!r} (arms in the file: {present}); name the arms with --leader/--follower",
+            file=path,
+            line=header_line,
+            column=f"{name}.x",
+        )
+    for c in POSE_CHANNELS:
+        if c not in arms[name]:
+            raise InputError("missing column", file=path, line=header_line, column=f"{name}.{c}")
+
+
+def _numbers(path, rows, lines, col_index, col_name, missing_ok=False):
+    """One column as floats, with the first bad cell located by line."""
+    cells = [r[col_index].strip() for r in rows]
+    try:
+        values = np.array(cells, dtype=float)
+    except ValueError:
+        values = np.empty(len(cells))
+        for k, c in enumerate(cells):
+            try:
+                values[k] = float(c)
+            except ValueError:
+                if missing_ok and c.lower() in _MISSING_WORDS:
+                    values[k] = np.nan
+                    continue
+                what = "empty cell" if not c else f"{c[:40]!r} is not a number"
+                raise InputError(what, file=path, line=int(lines[k]), column=col_name) from None
+    return values
+
+
+def read_demonstrations_csv(path, task=None, min_samples=MIN_SAMPLES, unit_tolerance=UNIT_TOLERANCE):
+    """Read a demonstration set from one CSV file (DESIGN §3).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    task : Task, optional
+        Leader and follower arms; default ``leader`` and ``follower``.
+    min_samples : int, optional
+        Fewest samples a demonstration may have.
+    unit_tolerance : float, optional
+        Quaternions within this of unit norm are normalized, others rejected.
+
+    Returns
+    -------
+    DemonstrationSet
+
+    Raises
+    ------
+    InputError
+        The first problem found: file, line (header = 1), column, what is wrong.
+    """
+    path = os.fspath(path)
+    task = Task() if task is None else task
+    header, header_line, rows, lines = _rows(path, _read_text(path))
+    for need in ("demo", "t"):
+        if need not in header:
+            raise InputError("missing column", file=path, line=header_line, column=need)
+    if not rows:
+        raise InputError("has a header but no data rows", file=path, line=header_line)
+    arms = _arms_in_header(header)
+    for name in task.arms:
+        _require_arm(path, header_line, arms, name)
+
+    labels = np.array([r[header.index("demo")].strip() for r in rows], dtype=object)
+    empty = np.flatnonzero(labels == "")
+    if len(empty):
+        raise InputError("empty demo label", file=path, line=int(lines[empty[0]]), column="demo")
+    t = _numbers(path, rows, lines, header.index("t"), "t")
+    channels = {}
+    for name in task.arms:
+        for channel, i in arms[name].items():
+            channels[(name, channel)] = _numbers(path, rows, lines, i, f"{name}.{channel}")
+
+    # rows of one demo keep their file order; demos keep the order of first appearance
+    order = {}
+    for k, lab in enumerate(labels):
+        order.setdefault(lab, []).append(k)
+    demos = []
+    for lab, idx in order.items():
+        idx = np.asarray(idx)
+        demo_arms = {}
+        for name in task.arms:
+            pose = np.stack([channels[(name, c)][idx] for c in POSE_CHANNELS], axis=1)
+            scalars = {c: channels[(name, c)][idx] for c in arms[name] if c not in POSE_CHANNELS}
+            demo_arms[name] = ArmTrajectory(pose=pose, scalars=scalars)
+        demos.append(Demonstration(str(lab), t[idx], demo_arms, source=path, lines=lines[idx]))
+    return DemonstrationSet(demos, task, min_samples=min_samples, unit_tolerance=unit_tolerance)
+
+
+def _fmt(x):
+    # repr is the shortest string that reads back to the same float
+    return repr(float(x))
+
+
+def demonstration_columns(demos):
+    """Column names of a demonstration CSV for a set: ``demo, t``, then each arm's pose and scalars."""
+    cols = ["demo", "t"]
+    for name in demos.task.arms:
+        cols += [f"{name}.{c}" for c in POSE_CHANNELS]
+        cols += [f"{name}.{c}" for c in demos.scalar_channels(name)]
+    return cols
+
+
+def write_demonstrations_csv(path, demos):
+    """Write a demonstration set as one CSV (DESIGN §3), atomically.
+
+    Values are written with the shortest representation that reads back to the
+    same float, so a write-read round trip is exact.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    demos : DemonstrationSet
+    """
+    cols = demonstration_columns(demos)
+    with atomic_open(path, "w", newline="") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(cols)
+        for d in demos:
+            blocks = [d.t[:, None]]
+            for name in demos.task.arms:
+                arm = d.arms[name]
+                blocks.append(arm.pose)
+                blocks += [arm.scalars[c][:, None] for c in demos.scalar_channels(name)]
+            table = np.concatenate(blocks, axis=1)
+            for row in table:
+                w.writerow([d.label, *map(_fmt, row)])
+
+
+@dataclass(frozen=True, eq=False)
+class LeaderStream:
+    """A recorded or live leader stream: what ``coarm follow`` reads.
+
+    Attributes
+    ----------
+    t : ndarray, shape (k,)
+        Time stamps, seconds, in file order (not checked for monotonicity: the
+        online controller ignores ticks that go back in time and counts them).
+    states : ndarray, shape (k, 7 * n_leaders)
+        Leader poses side by side; a missing or non-finite cell is NaN, which the
+        controller treats as a missing sample.
+    leaders : tuple of str
+    source : str or None
+    lines : ndarray of int, shape (k,) or None
+    """
+
+    t: np.ndarray
+    states: np.ndarray
+    leaders: tuple
+    source: str | None = None
+    lines: np.ndarray | None = None
+
+
+def read_leader_stream_csv(path, leaders=("leader",)):
+    """Read a leader stream: ``t`` and every leader arm's pose columns; other columns ignored.
+
+    Missing readings (an empty cell, ``nan``, ``inf``) are kept as NaN: a live
+    stream drops samples and the controller must hold through them. Anything
+    else that is not a number is an error.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    leaders : sequence of str
+        Leader arm names, as in the model.
+
+    Returns
+    -------
+    LeaderStream
+
+    Raises
+    ------
+    InputError
+    """
+    path = os.fspath(path)
+    header, header_line, rows, lines = _rows(path, _read_text(path))
+    if "t" not in header:
+        raise InputError("missing column", file=path, line=header_line, column="t")
+    if not rows:
+        raise InputError("has a header but no data rows", file=path, line=header_line)
+    arms = _arms_in_header(header)
+    t = _numbers(path, rows, lines, header.index("t"), "t")
+    bad = np.flatnonzero(~np.isfinite(t))
+    if len(bad):
+        raise InputError(f"time stamp {t[bad[0]]!r} is not a finite number", file=path,
+                         line=int(lines[bad[0]]), column="t")
+    blocks = []
+    for name in leaders:
+        _require_arm(path, header_line, arms, name)
+        blocks += [
+            _numbers(path, rows, lines, arms[name][c], f"{name}.{c}", missing_ok=True)[:, None]
+            for c in POSE_CHANNELS
+        ]
+    states = np.concatenate(blocks, axis=1)
+    states[~np.isfinite(states)] = np.nan
+    return LeaderStream(t=t, states=states, leaders=tuple(leaders), source=path, lines=lines)
+
+
+def write_leader_stream_csv(path, t, states, leaders=("leader",)):
+    """Write a leader stream CSV (``t`` then each leader's pose columns), atomically.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    t : ndarray, shape (k,)
+    states : ndarray, shape (k, 7 * n_leaders)
+    leaders : sequence of str
+    """
+    cols = ["t"] + [f"{a}.{c}" for a in leaders for c in POSE_CHANNELS]
+    table = np.concatenate([np.asarray(t, dtype=float)[:, None], np.asarray(states, dtype=float)], axis=1)
+    with atomic_open(path, "w", newline="") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(cols)
+        for row in table:
+            w.writerow(["nan" if not np.isfinite(x) else _fmt(x) for x in row])
+
+
+def follower_output_columns(followers, scalar_channels):
+    """Columns of ``coarm follow`` output (DESIGN §3).
+
+    Parameters
+    ----------
+    followers : sequence of str
+        Follower arm names.
+    scalar_channels : dict of str to sequence of str
+        Each follower's scalar channels.
+
+    Returns
+    -------
+    list of str
+        ``t``, every follower's pose then scalar columns, ``demo, phase, leader_phase, nu``.
+    """
+    cols = ["t"]
+    for a in followers:
+        cols += [f"{a}.{c}" for c in POSE_CHANNELS]
+        cols += [f"{a}.{c}" for c in scalar_channels[a]]
+    return cols + ["demo", "phase", "leader_phase", "nu"]
+
+
+def write_follower_output_csv(path, columns, numbers, demo_labels):
+    """Write ``coarm follow`` output atomically.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    columns : list of str
+        From :func:`follower_output_columns`.
+    numbers : ndarray, shape (k, len(columns) - 1)
+        Every column but ``demo``, in column order.
+    demo_labels : sequence of str, length k
+        The recognized demonstration per tick.
+    """
+    demo_at = columns.index("demo")
+    with atomic_open(path, "w", newline="") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(columns)
+        for row, label in zip(numbers, demo_labels):
+            cells = [f"{x:.10g}" for x in row]
+            cells.insert(demo_at, label)
+            w.writerow(cells)

@@ -1,0 +1,73 @@
+import numpy as np
+import pytest
+
+from coarm import ArmTrajectory, Demonstration, DemonstrationSet, InputError, Task
+from coarm.io import read_demonstrations, read_leader_stream, write_demonstrations, write_leader_stream_csv
+
+
+def _toy_set(n=40, seed=0):
+    rng = np.random.default_rng(seed)
+    demos = []
+    for j in range(3):
+        t = np.cumsum(rng.uniform(0.005, 0.02, n))
+        arms = {}
+        for name in ("leader", "follower"):
+            q = rng.normal(size=(n, 4))
+            q /= np.linalg.norm(q, axis=1, keepdims=True)
+            q[1:] *= np.sign(np.sum(q[1:] * q[:-1], axis=1))[:, None]
+            pose = np.concatenate([rng.normal(0, 0.1, (n, 3)), q], axis=1)
+            scalars = {"grasper": rng.uniform(0, 1, n)} if name == "follower" else {}
+            arms[name] = ArmTrajectory(pose, scalars)
+        demos.append(Demonstration(f"d{j}", t, arms))
+    return DemonstrationSet(demos)
+
+
+def test_round_trip_is_exact(tmp_path):
+    demos = _toy_set()
+    path = tmp_path / "demos.csv"
+    write_demonstrations(path, demos)
+    back = read_demonstrations(path)
+    assert back.labels == demos.labels
+    for a, b in zip(demos, back):
+        assert np.array_equal(a.t, b.t)
+        for arm in ("leader", "follower"):
+            assert np.array_equal(a.arms[arm].pose, b.arms[arm].pose)
+        assert np.array_equal(a.arms["follower"].scalars["grasper"], b.arms["follower"].scalars["grasper"])
+
+
+def test_nan_cell_names_line_and_column(tmp_path):
+    path = tmp_path / "demos.csv"
+    write_demonstrations(path, _toy_set())
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[50].split(",")
+    cells[header.index("leader.qx")] = "nan"
+    lines[50] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError) as e:
+        read_demonstrations(path)
+    assert e.value.line == 51 and e.value.column == "leader.qx"
+    assert str(e.value).startswith(f"{path}:51: column leader.qx:")
+
+
+def test_leader_stream_keeps_missing_samples(tmp_path):
+    t = np.arange(5) * 0.002
+    states = np.tile([0.1, 0.2, 0.3, 1, 0, 0, 0], (5, 1))
+    states[2, 0] = np.nan
+    path = tmp_path / "leader.csv"
+    write_leader_stream_csv(path, t, states)
+    s = read_leader_stream(path)
+    assert np.array_equal(s.t, t)
+    assert np.isnan(s.states[2, 0]) and np.isfinite(np.delete(s.states, 2, axis=0)).all()
+
+
+def test_other_arm_names(tmp_path):
+    demos = _toy_set()
+    path = tmp_path / "demos.csv"
+    write_demonstrations(path, demos)
+    text = path.read_text().replace("leader.", "psm_right.").replace("follower.", "psm_left.")
+    path.write_text(text)
+    with pytest.raises(InputError, match="no columns for arm 'leader'"):
+        read_demonstrations(path)
+    back = read_demonstrations(path, task=Task("psm_right", "psm_left"))
+    assert back.task.leaders == ("psm_right",)
