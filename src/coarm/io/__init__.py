@@ -6,9 +6,11 @@ picks the reader from ``format`` or, with ``format="auto"``, from the path.
 
 from __future__ import annotations
 
+import inspect
 import os
 
 from ..errors import InputError
+from . import jigsaws
 from .atomic import atomic_open, atomic_path
 from .csvfiles import (
     LeaderStream,
@@ -22,7 +24,15 @@ from .csvfiles import (
 from .npzfile import read_npz, write_npz
 
 #: Demonstration readers by format name: ``reader(path, task=None, **options) -> DemonstrationSet``.
-READERS = {"csv": read_demonstrations_csv}
+READERS = {
+    "csv": read_demonstrations_csv,
+    "jigsaws": jigsaws.read_jigsaws,
+}
+
+#: Leader stream readers by format name: ``reader(path, leaders, **options) -> LeaderStream``.
+LEADER_STREAM_READERS = {
+    "csv": read_leader_stream_csv,
+}
 
 
 def detect_format(path):
@@ -55,8 +65,28 @@ def detect_format(path):
     return "csv"
 
 
-_FOLDER_PROBES = []
-_SUFFIXES = []
+# (format, probe(folder) -> bool), tried in order on a folder
+_FOLDER_PROBES = [
+    ("jigsaws", jigsaws.looks_like_jigsaws),
+]
+# (format, file name endings), tried in order on a file; anything else is CSV
+_SUFFIXES = [
+    ("jigsaws", (".txt", ".txt.gz")),
+]
+
+
+def _call(reader, fmt, path, *args, **options):
+    """Call a reader, turning an option it does not take into an InputError (not a TypeError)."""
+    params = inspect.signature(reader).parameters
+    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        unknown = sorted(set(options) - set(params))
+        if unknown:
+            known = [n for n, p in params.items() if p.default is not p.empty and n != "task"]
+            raise InputError(
+                f"option {unknown[0]!r} does not apply to format {fmt!r} (its options: {', '.join(known)})",
+                file=path,
+            )
+    return reader(path, *args, **options)
 
 
 def read_demonstrations(path, task=None, format="auto", **options):
@@ -80,7 +110,7 @@ def read_demonstrations(path, task=None, format="auto", **options):
     fmt = detect_format(path) if format == "auto" else format
     if fmt not in READERS:
         raise InputError(f"unknown format {fmt!r}; known: {', '.join(sorted(READERS))}")
-    return READERS[fmt](path, task=task, **options)
+    return _call(READERS[fmt], fmt, os.fspath(path), task=task, **options)
 
 
 def write_demonstrations(path, demos):
@@ -88,12 +118,34 @@ def write_demonstrations(path, demos):
     write_demonstrations_csv(path, demos)
 
 
-def read_leader_stream(path, leaders=("leader",)):
-    """Read a leader stream CSV (``t`` and the leader arms' pose columns)."""
-    return read_leader_stream_csv(path, leaders)
+def read_leader_stream(path, leaders=("leader",), format="auto", **options):
+    """Read a leader stream: a CSV (``t`` and the leader arms' pose columns) or a rosbag2 bag.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    leaders : sequence of str
+        Leader arm names, as in the model.
+    format : str
+        ``"auto"`` or a key of :data:`LEADER_STREAM_READERS`.
+    **options
+        Passed to the reader (e.g. ``topics=`` for a bag).
+
+    Returns
+    -------
+    LeaderStream
+    """
+    fmt = detect_format(path) if format == "auto" else format
+    if fmt not in LEADER_STREAM_READERS:
+        raise InputError(
+            f"cannot read a leader stream from format {fmt!r}; known: {', '.join(sorted(LEADER_STREAM_READERS))}",
+            file=os.fspath(path),
+        )
+    return _call(LEADER_STREAM_READERS[fmt], fmt, os.fspath(path), leaders, **options)
 
 
 __all__ = [
+    "LEADER_STREAM_READERS",
     "READERS",
     "LeaderStream",
     "atomic_open",
