@@ -10,7 +10,7 @@ import inspect
 import os
 
 from ..errors import InputError
-from . import jigsaws
+from . import jigsaws, peeling
 from .atomic import atomic_open, atomic_path
 from .csvfiles import (
     LeaderStream,
@@ -27,6 +27,7 @@ from .npzfile import read_npz, write_npz
 READERS = {
     "csv": read_demonstrations_csv,
     "jigsaws": jigsaws.read_jigsaws,
+    "peeling": peeling.read_peeling,
 }
 
 #: Leader stream readers by format name: ``reader(path, leaders, **options) -> LeaderStream``.
@@ -72,6 +73,7 @@ _FOLDER_PROBES = [
 # (format, file name endings), tried in order on a file; anything else is CSV
 _SUFFIXES = [
     ("jigsaws", (".txt", ".txt.gz")),
+    ("peeling", (".mat",)),
 ]
 
 
