@@ -10,7 +10,7 @@ import inspect
 import os
 
 from ..errors import InputError
-from . import jigsaws, peeling
+from . import jigsaws, peeling, rosbag2
 from .atomic import atomic_open, atomic_path
 from .csvfiles import (
     LeaderStream,
@@ -28,11 +28,13 @@ READERS = {
     "csv": read_demonstrations_csv,
     "jigsaws": jigsaws.read_jigsaws,
     "peeling": peeling.read_peeling,
+    "rosbag2": rosbag2.read_rosbag2,
 }
 
 #: Leader stream readers by format name: ``reader(path, leaders, **options) -> LeaderStream``.
 LEADER_STREAM_READERS = {
     "csv": read_leader_stream_csv,
+    "rosbag2": rosbag2.read_rosbag2_leader_stream,
 }
 
 
@@ -68,10 +70,12 @@ def detect_format(path):
 
 # (format, probe(folder) -> bool), tried in order on a folder
 _FOLDER_PROBES = [
+    ("rosbag2", rosbag2.looks_like_rosbag2),
     ("jigsaws", jigsaws.looks_like_jigsaws),
 ]
 # (format, file name endings), tried in order on a file; anything else is CSV
 _SUFFIXES = [
+    ("rosbag2", (".db3", ".mcap")),
     ("jigsaws", (".txt", ".txt.gz")),
     ("peeling", (".mat",)),
 ]

@@ -1,0 +1,647 @@
+import os
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from coarm import ArmTrajectory, CoarmError, Demonstration, DemonstrationSet, InputError, Task
+from coarm.geometry import slerp
+from coarm.io import (
+    detect_format,
+    follower_output_columns,
+    read_demonstrations,
+    read_leader_stream,
+    write_leader_stream_csv,
+)
+from coarm.io import rosbag2 as rb
+from coarm.io.rosbag2 import (
+    BagLeaderStream,
+    TopicMap,
+    parse_topics,
+    read_rosbag2,
+    read_rosbag2_leader_stream,
+    resample,
+    topic_map,
+    write_demonstrations_rosbag2,
+    write_follower_output_bag,
+    write_rosbag2,
+)
+
+pytest.importorskip("rosbags")
+from rosbags.rosbag2 import StoragePlugin, Writer  # noqa: E402
+from rosbags.typesys import Stores, get_typestore  # noqa: E402
+
+TS = get_typestore(Stores.ROS2_HUMBLE)
+T = TS.types
+STORAGES = ["sqlite3", "mcap"]
+ORIGIN = 1_700_000_000_000_000_000  # a stamp in 2023, in ns
+
+
+# -- helpers: bags written with rosbags itself, message by message --------------------------
+
+
+def _header(ns):
+    return T["std_msgs/msg/Header"](
+        stamp=T["builtin_interfaces/msg/Time"](sec=int(ns // 10**9), nanosec=int(ns % 10**9)), frame_id="base"
+    )
+
+
+def _pose_msg(ns, pose):
+    x, y, z, qw, qx, qy, qz = map(float, pose)
+    return T["geometry_msgs/msg/PoseStamped"](
+        header=_header(ns),
+        pose=T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=x, y=y, z=z),
+            orientation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
+        ),
+    )
+
+
+def _transform_msg(ns, pose):
+    x, y, z, qw, qx, qy, qz = map(float, pose)
+    return T["geometry_msgs/msg/TransformStamped"](
+        header=_header(ns),
+        child_frame_id="tool",
+        transform=T["geometry_msgs/msg/Transform"](
+            translation=T["geometry_msgs/msg/Vector3"](x=x, y=y, z=z),
+            rotation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
+        ),
+    )
+
+
+def _joint_msg(ns, names, positions):
+    return T["sensor_msgs/msg/JointState"](
+        header=_header(ns),
+        name=list(names),
+        position=np.asarray(positions, dtype=np.float64),
+        velocity=np.zeros(0),
+        effort=np.zeros(0),
+    )
+
+
+def _float_msg(v):
+    return T["std_msgs/msg/Float64"](data=float(v))
+
+
+def _raw_bag(path, topics, storage="sqlite3"):
+    """topics: {topic: (msgtype, [(receive_ns, msg), ...])}; messages stored in receive order."""
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    with Writer(path, version=8, storage_plugin=plugin) as w:
+        conns = {topic: w.add_connection(topic, msgtype, typestore=TS) for topic, (msgtype, _) in topics.items()}
+        events = sorted((ns, topic, k) for topic, (_, msgs) in topics.items() for k, (ns, _) in enumerate(msgs))
+        for ns, topic, k in events:
+            msgtype, msgs = topics[topic]
+            w.write(conns[topic], ns, TS.serialize_cdr(msgs[k][1], msgtype))
+    return path
+
+
+def _motion(t):
+    """A smooth pose per time: position linear in t, rotation at constant angular velocity."""
+    t = np.asarray(t, dtype=float)
+    pos = np.stack([0.1 + 0.02 * t, -0.05 * t, 0.3 + 0.01 * t], axis=1)
+    rot = Rotation.from_rotvec(np.outer(t, [0.3, -0.2, 0.5])).as_quat()
+    return np.concatenate([pos, rot[:, [3, 0, 1, 2]]], axis=1)
+
+
+def _quaternion_gap(a, b):
+    """Largest component difference between two quaternion arrays, up to sign (arccos is too coarse near 0)."""
+    a, b = np.atleast_2d(a), np.atleast_2d(b)
+    return np.minimum(np.abs(a - b).max(axis=1), np.abs(a + b).max(axis=1)).max()
+
+
+def _random_poses(n, seed):
+    rng = np.random.default_rng(seed)
+    q = Rotation.from_rotvec(np.cumsum(rng.normal(0, 0.05, (n, 3)), axis=0)).as_quat()[:, [3, 0, 1, 2]]
+    return np.concatenate([rng.normal(0, 0.1, (n, 3)), q], axis=1)
+
+
+# -- round trips ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("storage", STORAGES)
+@pytest.mark.parametrize("scalar_type", ["Float64", "JointState"])
+def test_write_read_round_trip_is_exact(tmp_path, storage, scalar_type):
+    n = 300
+    t = np.arange(n) * 0.002
+    leader, follower = _random_poses(n, 0), _random_poses(n, 1)
+    grasper = np.sin(np.arange(n) * 0.1)
+    bag = tmp_path / "demo_1"
+    write_rosbag2(
+        bag,
+        t,
+        {"leader": leader, "follower": follower},
+        {"follower.grasper": grasper},
+        storage=storage,
+        scalar_type=scalar_type,
+        time_origin_ns=ORIGIN,
+    )
+    assert sorted(os.listdir(bag)) == sorted(["metadata.yaml", f"demo_1.{'mcap' if storage == 'mcap' else 'db3'}"])
+    assert detect_format(bag) == "rosbag2"
+    demos = read_demonstrations(bag)
+    assert demos.labels == ["demo_1"]
+    d = demos[0]
+    assert np.array_equal(np.rint(d.t * 1e9).astype(np.int64), np.rint(t * 1e9).astype(np.int64))
+    assert np.array_equal(d.arms["leader"].pose, leader)
+    assert np.array_equal(d.arms["follower"].pose, follower)
+    assert np.array_equal(d.arms["follower"].scalars["grasper"], grasper)
+    assert d.arms["leader"].scalars == {}
+
+
+@pytest.mark.parametrize("storage", STORAGES)
+def test_leader_stream_and_follower_output_keep_original_stamps(tmp_path, storage):
+    rng = np.random.default_rng(2)
+    ns = ORIGIN + np.cumsum(rng.integers(1_900_000, 2_100_000, 200))  # ~500 Hz with jitter, in ns
+    poses = _random_poses(200, 3)
+    bag = _raw_bag(
+        tmp_path / "run",
+        {"/psm2/pose": ("geometry_msgs/msg/PoseStamped", [(int(s), _pose_msg(int(s), p)) for s, p in zip(ns, poses)])},
+        storage,
+    )
+    stream = read_leader_stream(bag, leaders=("leader",), topics="leader=/psm2/pose")
+    assert isinstance(stream, BagLeaderStream)
+    assert stream.time_origin_ns == int(ns[0])
+    assert np.array_equal(np.rint(stream.t * 1e9).astype(np.int64), ns - ns[0])
+    assert np.array_equal(stream.states, poses)
+
+    columns = follower_output_columns(["follower"], {"follower": ["grasper"]})
+    k = len(stream.t)
+    numbers = np.column_stack(
+        [stream.t, _random_poses(k, 4), np.linspace(0, 1, k), np.linspace(0, 1, k), np.linspace(0, 0.9, k), np.ones(k)]
+    )
+    labels = ["d1"] * (k // 2) + ["d2"] * (k - k // 2)
+    out = tmp_path / "commands"
+    write_follower_output_bag(
+        out,
+        columns,
+        numbers,
+        labels,
+        topics="follower=/psm1/pose",
+        storage=storage,
+        time_origin_ns=stream.time_origin_ns,
+    )
+    back = read_rosbag2_leader_stream(out, leaders=("follower",), topics="follower=/psm1/pose")
+    assert back.time_origin_ns == int(ns[0])
+    assert np.array_equal(np.rint(back.t * 1e9).astype(np.int64), ns - ns[0])
+    assert np.array_equal(back.states, numbers[:, 1:8])
+    # the scalar channel and the diagnostics are there too, stamped with the tick times
+    raw = _read_raw(out)
+    assert [m.data for _, m in raw["/coarm/demo"]] == labels
+    assert np.array_equal([m.data for _, m in raw["/coarm/nu"]], np.ones(k))
+    assert np.array_equal([m.data for _, m in raw["/follower/grasper"]], numbers[:, 8])
+    assert np.array_equal([s for s, _ in raw["/coarm/phase"]], ns)
+
+
+def _read_raw(bag):
+    from rosbags.rosbag2 import Reader
+
+    out = {}
+    with Reader(bag) as r:
+        for conn, ns, data in r.messages():
+            out.setdefault(conn.topic, []).append((ns, TS.deserialize_cdr(data, conn.msgtype)))
+    return out
+
+
+def test_demonstration_set_as_folder_of_bags_round_trips(tmp_path):
+    rng = np.random.default_rng(5)
+    demos = []
+    for j in range(3):
+        n = 40 + 10 * j
+        t = np.cumsum(rng.uniform(0.005, 0.02, n))
+        arms = {
+            "tool_a": ArmTrajectory(_random_poses(n, 10 + j)),
+            "tool_b": ArmTrajectory(_random_poses(n, 20 + j)),
+            "camera": ArmTrajectory(_random_poses(n, 30 + j), {"zoom": rng.uniform(0, 1, n)}),
+        }
+        demos.append(Demonstration(f"demo-{j}", t, arms))
+    task = Task(("tool_a", "tool_b"), ("camera",))
+    original = DemonstrationSet(demos, task)
+    folder = tmp_path / "bags"
+    write_demonstrations_rosbag2(folder, original, storage="mcap")
+    assert detect_format(folder) == "rosbag2"
+    back = read_demonstrations(folder, task=task)
+    assert back.labels == original.labels
+    for a, b in zip(original, back):
+        assert np.allclose(b.t, a.t - a.t[0], atol=1e-9, rtol=0)
+        for arm in task.arms:
+            assert np.array_equal(a.arms[arm].pose, b.arms[arm].pose)
+        assert np.array_equal(a.arms["camera"].scalars["zoom"], b.arms["camera"].scalars["zoom"])
+
+
+def test_single_storage_file_is_a_bag(tmp_path):
+    n = 30
+    write_rosbag2(
+        tmp_path / "b",
+        np.arange(n) * 0.01,
+        {"leader": _random_poses(n, 6), "follower": _random_poses(n, 7)},
+        storage="mcap",
+    )
+    single = tmp_path / "b" / "b.mcap"
+    assert detect_format(single) == "rosbag2"
+    assert read_demonstrations(single).labels == ["b"]
+
+
+# -- resampling -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("storage", STORAGES)
+def test_topics_at_different_rates_are_resampled_onto_the_first_leader(tmp_path, storage):
+    rng = np.random.default_rng(8)
+    lead_ns = ORIGIN + np.arange(0, 2_000_000_000, 2_000_000)  # 500 Hz for 2 s
+    # the follower starts later, ends earlier, at ~333 Hz with jitter, and arrives out of order
+    foll_ns = ORIGIN + 100_000_000 + np.cumsum(rng.integers(2_500_000, 3_500_000, 500))
+    foll_ns = foll_ns[foll_ns < ORIGIN + 1_800_000_000]
+    jaw_ns = ORIGIN + 50_000_000 + np.arange(0, 1_900_000_000, 10_000_000)  # 100 Hz
+    sec = lambda ns: (np.asarray(ns) - ORIGIN) / 1e9  # noqa: E731
+    follower_msgs = [(int(s) + 5_000_000, _transform_msg(int(s), p)) for s, p in zip(foll_ns, _motion(sec(foll_ns)))]
+    # message 10 arrives after message 11: a bag stores arrival order, coarm sorts by header stamp
+    follower_msgs[10] = (follower_msgs[11][0] + 1, follower_msgs[10][1])
+    bag = _raw_bag(
+        tmp_path / "rates",
+        {
+            "/psm2/pose": (
+                "geometry_msgs/msg/PoseStamped",
+                [(int(s), _pose_msg(int(s), p)) for s, p in zip(lead_ns, _motion(sec(lead_ns)))],
+            ),
+            "/psm1/pose": ("geometry_msgs/msg/TransformStamped", follower_msgs),
+            "/psm1/jaw": (
+                "sensor_msgs/msg/JointState",
+                [(int(s), _joint_msg(int(s), ["wrist", "jaw"], [9.0, 0.5 + sec(s)])) for s in jaw_ns],
+            ),
+        },
+        storage,
+    )
+    demos = read_rosbag2(bag, topics="leader=/psm2/pose,follower=/psm1/pose,follower.grasper=/psm1/jaw:jaw")
+    d = demos[0]
+    kept = lead_ns[(lead_ns >= foll_ns[0]) & (lead_ns <= foll_ns[-1])]
+    assert np.array_equal(np.rint(d.t * 1e9).astype(np.int64), kept - kept[0])
+    truth = _motion(sec(kept))
+    assert np.array_equal(d.arms["leader"].pose, truth)  # the base topic is copied, not interpolated
+    follower = d.arms["follower"]
+    # positions are linear in time: linear interpolation is exact up to rounding
+    assert np.abs(follower.position - truth[:, :3]).max() < 1e-12
+    # a constant angular velocity: slerp between two samples is the rotation in between
+    assert _quaternion_gap(follower.orientation, truth[:, 3:]) < 1e-12
+    assert np.abs(follower.scalars["grasper"] - (0.5 + sec(kept))).max() < 1e-12
+
+
+def test_resample_copies_exact_hits_and_interpolates_between():
+    t_src = np.array([0, 10, 20, 40], dtype=np.int64)
+    values = np.array([[0.0], [1.0], [3.0], [7.0]])
+    out = resample(t_src, values, np.array([0, 5, 10, 30, 40], dtype=np.int64))
+    assert np.array_equal(out[:, 0], [0.0, 0.5, 1.0, 5.0, 7.0])
+    q = Rotation.from_rotvec([[0, 0, 0], [0, 0, 1.0]]).as_quat()[:, [3, 0, 1, 2]]
+    mid = resample(np.array([0.0, 1.0]), q, np.array([0.25, 1.0]), rotation=True)
+    assert np.allclose(mid[0], Rotation.from_rotvec([0, 0, 0.25]).as_quat()[[3, 0, 1, 2]], atol=1e-12)
+    assert np.array_equal(mid[1], q[1])
+
+
+@given(
+    st.lists(st.integers(1, 10**7), min_size=2, max_size=20),
+    st.lists(st.floats(0.0, 1.0), min_size=1, max_size=20),
+    st.integers(0, 2**32 - 1),
+)
+def test_resample_matches_a_sample_by_sample_reference(steps, where, seed):
+    rng = np.random.default_rng(seed)
+    t_src = ORIGIN + np.concatenate([[0], np.cumsum(steps)]).astype(np.int64)
+    t_dst = t_src[0] + np.rint(np.asarray(where) * (t_src[-1] - t_src[0])).astype(np.int64)
+    values = rng.normal(size=(len(t_src), 3))
+    q = rng.normal(size=(len(t_src), 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    lin = resample(t_src, values, t_dst)
+    rot = resample(t_src, q, t_dst, rotation=True)
+    for k, s in enumerate(t_dst):
+        i = int(np.searchsorted(t_src, s, side="right")) - 1
+        if t_src[i] == s:
+            assert np.array_equal(lin[k], values[i]) and np.array_equal(rot[k], q[i])
+            continue
+        f = (s - t_src[i]) / (t_src[i + 1] - t_src[i])
+        assert np.allclose(lin[k], values[i] + f * (values[i + 1] - values[i]), rtol=0, atol=1e-12)
+        assert _quaternion_gap(rot[k], slerp(q[i], q[i + 1], f)) < 1e-12
+
+
+# -- time stamps ----------------------------------------------------------------------------
+
+
+def test_float64_uses_receive_time_stamps_are_sorted_and_duplicates_keep_the_first(tmp_path):
+    ns = ORIGIN + np.arange(50) * 10_000_000
+    poses = _motion((ns - ORIGIN) / 1e9)
+    pose_msgs = [(int(s), _pose_msg(int(s), p)) for s, p in zip(ns, poses)]
+    pose_msgs.insert(20, (int(ns[20]) + 1, _pose_msg(int(ns[20]), poses[21])))  # same stamp again, later
+    pose_msgs[30] = (int(ns[31]) + 1, pose_msgs[30][1])  # stamp 30 arrives after stamp 31
+    bag = _raw_bag(
+        tmp_path / "f64",
+        {
+            "/leader/pose": ("geometry_msgs/msg/PoseStamped", pose_msgs),
+            "/follower/pose": (
+                "geometry_msgs/msg/PoseStamped",
+                [(int(s), _pose_msg(int(s), p)) for s, p in zip(ns, poses)],
+            ),
+            "/follower/grasper": ("std_msgs/msg/Float64", [(int(s), _float_msg((s - ORIGIN) / 1e9)) for s in ns]),
+        },
+    )
+    demos = read_rosbag2(bag)  # topics found by name: /leader/pose, /follower/pose, /follower/grasper
+    d = demos[0]
+    assert d.n_samples == 50
+    assert np.array_equal(d.arms["leader"].pose, poses)
+    assert np.allclose(d.arms["follower"].scalars["grasper"], d.t, atol=1e-12)
+
+
+def test_unset_header_stamps_are_reported_and_receive_time_reads_them(tmp_path):
+    ns = ORIGIN + np.arange(30) * 10_000_000
+    msgs = [(int(s), _pose_msg(0, p)) for s, p in zip(ns, _random_poses(30, 9))]
+    bag = _raw_bag(
+        tmp_path / "nostamp",
+        {
+            "/leader/pose": ("geometry_msgs/msg/PoseStamped", msgs),
+            "/follower/pose": ("geometry_msgs/msg/PoseStamped", msgs),
+        },
+    )
+    with pytest.raises(InputError, match=r"all 30 messages have the same time stamp .* stamps='receive'"):
+        read_rosbag2(bag)
+    demos = read_rosbag2(bag, stamps="receive")
+    assert np.allclose(demos[0].t, np.arange(30) * 0.01, atol=1e-12)
+    with pytest.raises(InputError, match="stamps must be"):
+        read_rosbag2(bag, stamps="wall")
+
+
+# -- errors ---------------------------------------------------------------------------------
+
+
+@pytest.fixture()
+def simple_bag(tmp_path):
+    n = 20
+    path = tmp_path / "simple"
+    write_rosbag2(
+        path,
+        np.arange(n) * 0.01,
+        {"leader": _random_poses(n, 11), "follower": _random_poses(n, 12)},
+        {"follower.grasper": np.zeros(n)},
+    )
+    return path
+
+
+def test_missing_topic_names_the_bag_and_lists_candidates(simple_bag):
+    with pytest.raises(InputError) as e:
+        read_rosbag2(simple_bag, topics="leader=/psm9/pose,follower=/follower/pose")
+    msg = str(e.value)
+    assert msg.startswith(f"{simple_bag}: no topic /psm9/pose (for leader) in the bag")
+    assert "/follower/pose (geometry_msgs/msg/PoseStamped)" in msg
+
+
+def test_wrong_message_type_is_named(simple_bag):
+    with pytest.raises(InputError) as e:
+        read_rosbag2(simple_bag, topics="leader=/follower/grasper,follower=/follower/pose")
+    assert (
+        "topic /follower/grasper (for leader) carries std_msgs/msg/Float64; an arm pose needs "
+        "geometry_msgs/msg/PoseStamped or geometry_msgs/msg/TransformStamped"
+    ) in str(e.value)
+    with pytest.raises(InputError, match="a scalar channel needs sensor_msgs/msg/JointState or std_msgs/msg/Float64"):
+        read_rosbag2(
+            simple_bag,
+            scalar_topics={"follower.grasper": "/leader/pose"},
+            arm_topics={"leader": "/leader/pose", "follower": "/follower/pose"},
+        )
+
+
+def test_unmapped_arm_and_foreign_channel(simple_bag):
+    with pytest.raises(InputError, match="no topic for arm 'follower'"):
+        read_rosbag2(simple_bag, topics="leader=/leader/pose")
+    with pytest.raises(InputError, match="names arm 'other', which is not in the task"):
+        read_rosbag2(simple_bag, topics="leader=/leader/pose,follower=/follower/pose,other.x=/follower/grasper")
+
+
+def test_empty_bag_and_topic_without_messages(tmp_path):
+    empty = _raw_bag(tmp_path / "empty", {})
+    with pytest.raises(InputError, match="bag has no topics"):
+        read_rosbag2(empty)
+    silent = _raw_bag(
+        tmp_path / "silent",
+        {
+            "/leader/pose": ("geometry_msgs/msg/PoseStamped", []),
+            "/follower/pose": ("geometry_msgs/msg/PoseStamped", []),
+        },
+    )
+    with pytest.raises(InputError, match=r"topic /leader/pose \(for leader\) has no messages"):
+        read_rosbag2(silent)
+
+
+def test_bad_values_name_topic_message_and_stamp(tmp_path):
+    ns = ORIGIN + np.arange(20) * 10_000_000
+    poses = _random_poses(20, 13)
+    bad = poses.copy()
+    bad[7, 1] = np.nan
+    zero_q = poses.copy()
+    zero_q[3, 3:] = 0.0
+
+    def bag(name, leader):
+        return _raw_bag(
+            tmp_path / name,
+            {
+                "/leader/pose": (
+                    "geometry_msgs/msg/PoseStamped",
+                    [(int(s), _pose_msg(int(s), p)) for s, p in zip(ns, leader)],
+                ),
+                "/follower/pose": (
+                    "geometry_msgs/msg/PoseStamped",
+                    [(int(s), _pose_msg(int(s), p)) for s, p in zip(ns, poses)],
+                ),
+            },
+        )
+
+    with pytest.raises(InputError) as e:
+        read_rosbag2(bag("nan", bad))
+    assert str(e.value) == (
+        f"{tmp_path / 'nan'}: topic /leader/pose, message 8 (stamp {(ns[7]) / 1e9:.9f} s): "
+        "leader.y is nan, not a finite number"
+    )
+    with pytest.raises(InputError, match=r"topic /leader/pose, message 4 .*: orientation quaternion has norm 0"):
+        read_rosbag2(bag("zero", zero_q))
+
+
+def test_joint_state_problems(tmp_path):
+    ns = ORIGIN + np.arange(20) * 10_000_000
+    poses = [(int(s), _pose_msg(int(s), p)) for s, p in zip(ns, _random_poses(20, 14))]
+    bag = _raw_bag(
+        tmp_path / "js",
+        {
+            "/leader/pose": ("geometry_msgs/msg/PoseStamped", poses),
+            "/follower/pose": ("geometry_msgs/msg/PoseStamped", poses),
+            "/follower/jaw": ("sensor_msgs/msg/JointState", [(int(s), _joint_msg(int(s), ["a"], [1.0])) for s in ns]),
+            "/follower/none": ("sensor_msgs/msg/JointState", [(int(s), _joint_msg(int(s), [], [])) for s in ns]),
+        },
+    )
+    base = "leader=/leader/pose,follower=/follower/pose,"
+    assert np.array_equal(
+        read_rosbag2(bag, topics=base + "follower.g=/follower/jaw")[0].arms["follower"].scalars["g"], np.ones(20)
+    )
+    with pytest.raises(InputError, match=r"JointState has no joint 'jaw' \(joints: a\)"):
+        read_rosbag2(bag, topics=base + "follower.g=/follower/jaw:jaw")
+    with pytest.raises(InputError, match="JointState has no positions"):
+        read_rosbag2(bag, topics=base + "follower.g=/follower/none")
+
+
+def test_topics_that_do_not_overlap(tmp_path):
+    a = ORIGIN + np.arange(20) * 10_000_000
+    b = a + 10**9
+    bag = _raw_bag(
+        tmp_path / "apart",
+        {
+            "/leader/pose": (
+                "geometry_msgs/msg/PoseStamped",
+                [(int(s), _pose_msg(int(s), p)) for s, p in zip(a, _random_poses(20, 1))],
+            ),
+            "/follower/pose": (
+                "geometry_msgs/msg/PoseStamped",
+                [(int(s), _pose_msg(int(s), p)) for s, p in zip(b, _random_poses(20, 2))],
+            ),
+        },
+    )
+    with pytest.raises(InputError, match="the topics do not overlap in time"):
+        read_rosbag2(bag)
+
+
+def test_topics_found_by_name_must_be_unambiguous(tmp_path):
+    ns = ORIGIN + np.arange(20) * 10_000_000
+    poses = [(int(s), _pose_msg(int(s), p)) for s, p in zip(ns, _random_poses(20, 3))]
+    bag = _raw_bag(
+        tmp_path / "two",
+        {
+            "/leader/measured": ("geometry_msgs/msg/PoseStamped", poses),
+            "/leader/setpoint": ("geometry_msgs/msg/PoseStamped", poses),
+            "/follower/pose": ("geometry_msgs/msg/PoseStamped", poses),
+        },
+    )
+    with pytest.raises(
+        InputError, match=r"several pose topics could be arm 'leader' \(/leader/measured, /leader/setpoint\)"
+    ):
+        read_rosbag2(bag)
+    with pytest.raises(InputError, match=r"no pose topic names arm 'tool'"):
+        read_rosbag2(bag, task=Task("tool", "follower"))
+
+
+def test_paths_that_are_not_bags(tmp_path):
+    with pytest.raises(InputError, match="holds no rosbag2 bag"):
+        read_rosbag2(tmp_path)
+    with pytest.raises(InputError, match="no such file or folder"):
+        read_rosbag2(tmp_path / "missing")
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "metadata.yaml").write_text("rosbag2_bagfile_information: {version: 8}\n")
+    with pytest.raises(InputError, match="cannot open as a rosbag2 bag"):
+        read_rosbag2(broken)
+
+
+def test_leader_stream_needs_one_bag(tmp_path, simple_bag):
+    write_rosbag2(tmp_path / "second", np.arange(20) * 0.01, {"leader": _random_poses(20, 1)})
+    with pytest.raises(InputError, match="holds 2 bags; a leader stream is one bag"):
+        read_rosbag2_leader_stream(tmp_path)
+    two = read_rosbag2_leader_stream(
+        simple_bag,
+        leaders=("follower", "leader"),
+        topics="leader=/leader/pose,follower=/follower/pose,follower.grasper=/x",
+    )
+    assert two.states.shape == (20, 14)
+
+
+def test_reader_options_are_checked_at_the_entry_point(tmp_path, simple_bag):
+    csv = tmp_path / "leader.csv"
+    write_leader_stream_csv(csv, np.arange(3) * 0.1, _random_poses(3, 0))
+    with pytest.raises(InputError, match="option 'topics' does not apply to format 'csv'"):
+        read_leader_stream(csv, topics="leader=/a")
+    with pytest.raises(InputError, match="option 'users' does not apply to format 'rosbag2'"):
+        read_demonstrations(simple_bag, users="B")
+
+
+# -- topic maps -----------------------------------------------------------------------------
+
+
+def test_parse_topics():
+    tm = parse_topics(" leader=/psm2/pose, follower=psm1/pose ,follower.grasper=/psm1/jaw:jaw,")
+    assert tm.arms == {"leader": "/psm2/pose", "follower": "/psm1/pose"}
+    assert tm.scalars == {("follower", "grasper"): ("/psm1/jaw", "jaw")}
+    assert parse_topics(str(tm)) == tm
+    merged = topic_map("leader=/a", arm_topics={"follower": "/b"}, scalar_topics={"follower.g": "/c"})
+    assert merged == TopicMap({"leader": "/a", "follower": "/b"}, {("follower", "g"): ("/c", None)})
+    assert topic_map({"leader": "/a"}) == TopicMap({"leader": "/a"}, {})
+    assert topic_map() is None
+    for bad, why in [
+        ("leader", "not KEY=TOPIC"),
+        ("leader=/a,leader=/b", "given twice"),
+        ("1x=/a", "not an arm name"),
+        ("leader=/a b", "not a ROS topic name"),
+        ("", "maps no topic"),
+        ("a.=/x", "not a channel name"),
+    ]:
+        with pytest.raises(InputError, match=why):
+            parse_topics(bad)
+    with pytest.raises(InputError, match="is not ARM.CHANNEL"):
+        topic_map(scalar_topics={"grasper": "/x"})
+
+
+# -- writing --------------------------------------------------------------------------------
+
+
+def test_writer_replaces_a_bag_and_refuses_anything_else(tmp_path):
+    path = tmp_path / "out"
+    write_rosbag2(path, np.arange(10) * 0.1, {"leader": _random_poses(10, 1)})
+    write_rosbag2(path, np.arange(12) * 0.1, {"leader": _random_poses(12, 2)})
+    assert read_rosbag2_leader_stream(path).states.shape == (12, 7)
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "a.txt").write_text("keep me")
+    with pytest.raises(InputError, match="exists and is not a rosbag2 bag"):
+        write_rosbag2(other, np.arange(10) * 0.1, {"leader": _random_poses(10, 1)})
+    assert (other / "a.txt").read_text() == "keep me"
+    with pytest.raises(InputError, match="a rosbag2 bag is a folder"):
+        write_rosbag2(tmp_path / "x.mcap", np.arange(10) * 0.1, {"leader": _random_poses(10, 1)})
+    assert sorted(os.listdir(tmp_path)) == ["notes", "out"]
+
+
+def test_failed_write_leaves_nothing_behind(tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real = TS.serialize_cdr
+
+    def failing(msg, msgtype):
+        calls["n"] += 1
+        if calls["n"] > 15:
+            raise OSError("disk full")
+        return real(msg, msgtype)
+
+    monkeypatch.setattr(rb._ros()["typestore"], "serialize_cdr", failing)
+    with pytest.raises(OSError, match="disk full"):
+        write_rosbag2(tmp_path / "out", np.arange(30) * 0.1, {"leader": _random_poses(30, 1)})
+    assert os.listdir(tmp_path) == []
+
+
+def test_writer_checks_its_input(tmp_path):
+    t = np.arange(10) * 0.1
+    p = _random_poses(10, 1)
+    cases = [
+        (dict(t=t[::-1]), "must increase strictly"),
+        (dict(t=np.r_[t[:-1], np.nan]), "tick 10: time nan is not a finite number"),
+        (dict(poses={"leader": p[:5]}), r"poses have shape \(5, 7\), expected \(10, 7\)"),
+        (dict(poses={"leader": np.where(np.arange(10)[:, None] == 3, np.inf, p)}), "tick 4: leader.x is inf"),
+        (dict(scalars={"leader.g": np.ones(3)}), "channel leader.g"),
+        (dict(storage="bag1"), "storage must be one of sqlite3, mcap"),
+        (dict(scalar_type="Int32"), "scalar_type must be"),
+        (dict(time_origin_ns=-(10**12)), "before 1970"),
+        (
+            dict(topics="leader=/x", scalars={"leader.g": np.ones(10)}, scalar_topics={"leader.g": "/x"}),
+            "topic /x would carry two channels",
+        ),
+    ]
+    for change, why in cases:
+        kwargs = dict(t=t, poses={"leader": p}) | change
+        with pytest.raises(InputError, match=why):
+            write_rosbag2(tmp_path / "out", **kwargs)
+    assert os.listdir(tmp_path) == []
+
+
+def test_missing_rosbags_is_one_clear_error(monkeypatch):
+    monkeypatch.setattr(rb, "_ROS", {})
+    monkeypatch.setitem(sys.modules, "rosbags.rosbag2", None)
+    with pytest.raises(CoarmError, match=r"needs rosbags: pip install 'coarm\[ros\]'"):
+        rb._ros()
