@@ -17,8 +17,8 @@ edge. By default the active arm leads and the passive arm follows.
 Sample rate. The file does not record it. The default, :data:`PEELING_RATE` =
 100 Hz, is the rate the dataset's own loading script assumes (it turns
 position differences into velocities by multiplying by 100), and it gives
-plausible hand speeds: the peeling arm's median speed is then 4.7 cm/s and
-its fastest 0.44 m/s, the two sequences last 138 s and 73 s. It is an
+plausible hand speeds: the peeling arm's median speed is then 4.7 and 7.0
+cm/s in the two sequences and its fastest 0.44 m/s; they last 138 s and 73 s. It is an
 assumption all the same; pass ``rate=`` if you know better.
 
 Segment labels. The same file holds per-sample segment labels 1-5 (variable
