@@ -64,6 +64,34 @@ _placeholder("evaluate", "scenario metrics, ablations and baselines", 6, _json_a
 _placeholder("bench", "latency and build-time benchmarks", 4, _json_args)
 
 
+def _scenario_args(p):
+    from .scenarios import SCENARIOS
+
+    p.add_argument("name", choices=sorted(SCENARIOS), help="built-in task")
+    p.add_argument("-o", "--output", required=True, help="folder to write (created if missing)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the demonstrations and executions (default 0)")
+    p.add_argument("--rate", type=float, default=125.0, help="demonstration sample rate, Hz (default 125)")
+    p.add_argument("--control-rate", type=float, default=500.0, help="execution tick rate, Hz (default 500)")
+
+
+def _scenario_run(args):
+    from .scenarios import write_scenario
+
+    def say(line):
+        print(f"coarm scenario: {line}", file=sys.stderr, flush=True)
+
+    write_scenario(args.output, args.name, seed=args.seed, rate=args.rate, control_rate=args.control_rate,
+                   progress=say)
+    return 0
+
+
+COMMANDS["scenario"] = (
+    "write a built-in task's demonstrations and simulated operator executions (leader stream + ground truth) as CSV",
+    _scenario_args,
+    _scenario_run,
+)
+
+
 def build_parser():
     """The argument parser with every registered subcommand."""
     parser = argparse.ArgumentParser(
