@@ -553,6 +553,9 @@ def test_reader_options_are_checked_at_the_entry_point(tmp_path, simple_bag):
         read_leader_stream(csv, topics="leader=/a")
     with pytest.raises(InputError, match="option 'users' does not apply to format 'rosbag2'"):
         read_demonstrations(simple_bag, users="B")
+    # an option left at None is not given: a command line may pass all of its options to any reader
+    assert read_leader_stream(csv, topics=None).states.shape == (3, 7)
+    assert len(read_demonstrations(simple_bag, users=None, rate=None, topics=None)) == 1
 
 
 # -- topic maps -----------------------------------------------------------------------------

@@ -82,7 +82,12 @@ _SUFFIXES = [
 
 
 def _call(reader, fmt, path, *args, **options):
-    """Call a reader, turning an option it does not take into an InputError (not a TypeError)."""
+    """Call a reader, turning an option it does not take into an InputError (not a TypeError).
+
+    An option given as None counts as not given (the reader's default), so a
+    command line can pass every option it has and let each reader take its own.
+    """
+    options = {k: v for k, v in options.items() if v is not None}
     params = inspect.signature(reader).parameters
     if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
         unknown = sorted(set(options) - set(params))
