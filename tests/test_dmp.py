@@ -208,22 +208,32 @@ def test_two_follower_arms_with_a_grasper_each():
     assert np.linalg.norm(r["pose"][-1, 0, :3] - r["pose"][-1, 1, :3]) > 0.05
 
 
-def test_reproduction_on_the_builtin_peg_transfer():
-    scenarios = pytest.importorskip("coarm.scenarios", reason="coarm.scenarios (peg transfer) is not on this branch")
-    demos = scenarios.peg_transfer()
-    demos = getattr(demos, "demos", demos)
-    dmps = fit_follower_dmps(demos)
+@pytest.fixture(scope="module")
+def peg_transfer():
+    from coarm.scenarios import peg_transfer
+
+    demos = peg_transfer()
+    return demos, fit_follower_dmps(demos)
+
+
+def test_reproduction_on_the_builtin_peg_transfer(peg_transfer):
+    demos, dmps = peg_transfer
     dt = demos.sample_period
     for j in range(len(demos)):
         r = rollout(dmps, j, dt, np.ones(int(round(dmps.duration[j] / dt))))
-        lin, _, q, _ = dmps.demonstrated(j, r["progress"])
-        for arm in range(dmps.n_arms):
-            pos = np.linalg.norm(r["pose"][:, arm, :3] - lin[:, 3 * arm : 3 * arm + 3], axis=1)
-            assert rms(pos) <= 0.5e-3
-            assert math.degrees(rms(quaternion_angle(r["pose"][:, arm, 3:], q[:, arm]))) <= 0.5
-        for c in range(dmps.n_scalars):
-            values = lin[:, 3 * dmps.n_arms + c]
-            assert rms(r["scalars"][:, c] - values) <= 0.01 * max(np.ptp(values), 1e-9)
+        pos, ori, sca = reproduction_errors(dmps, r, j)
+        assert rms(pos) <= 0.5e-3
+        assert math.degrees(rms(ori)) <= 0.5
+        assert rms(sca[:, 0]) <= 0.01 * np.ptp(demos[j].arms["follower"].scalars["grasper"])
+
+
+def test_peg_transfer_re_timed_stays_on_path(peg_transfer):
+    _, dmps = peg_transfer
+    nu, _ = smooth_nu_profile(3500, np.random.default_rng(7))
+    r = rollout(dmps, 2, DT, nu)
+    pos, ori, _ = reproduction_errors(dmps, r, 2)
+    assert r["progress"][-1] > 0.5
+    assert pos.max() <= 0.5e-3 and math.degrees(ori.max()) <= 0.5
 
 
 def test_more_basis_functions_resolve_finer_time():
@@ -462,11 +472,13 @@ def test_numba_step_allocates_nothing(dmps):
     it = DMPIntegrator(dmps, DMPSettings(backend="numba"))
     for _ in range(10):
         it.step(DT, 1.0)
+    pose, velocity = np.empty((1, 7)), np.empty((1, 6))
     tracemalloc.start()
     snapshot = tracemalloc.take_snapshot()
     for _ in range(2000):
         it.step(DT, 1.0)
-        it.read_pose(it._pose)
+        it.read_pose(pose)
+        it.read_velocity(velocity)
     grown = sum(s.size_diff for s in tracemalloc.take_snapshot().compare_to(snapshot, "filename") if s.size_diff > 0)
     tracemalloc.stop()
     assert grown < 2000  # bytes, over 2000 ticks: nothing per tick
@@ -641,6 +653,13 @@ def test_model_arrays_survive_an_npz_file(dmps, tmp_path):
 # ---------------------------------------------------------------------------------------
 
 
+def test_read_outs_cannot_be_written_into(dmps):
+    it = DMPIntegrator(dmps)
+    for view in (it.pose, it.position, it.orientation, it.scalars, it.velocity, it.scalar_rates):
+        with pytest.raises(ValueError):
+            view[...] = 0.0
+
+
 def test_bad_calls_raise_one_line_errors(dmps):
     it = DMPIntegrator(dmps)
     for nu in (0.0, -1.0, math.nan):
@@ -710,3 +729,21 @@ def test_reproduction_on_real_jigsaws_motion():
         assert rms(pos) <= 0.5e-3
         assert math.degrees(rms(ori)) <= 1.0
         assert rms(sca) <= 0.02 * np.ptp(demos[j].arms["follower"].scalars["grasper"])
+
+
+# ---------------------------------------------------------------------------------------
+# benchmark function (shape of the report only: targets live in `coarm bench`, not in tests)
+# ---------------------------------------------------------------------------------------
+
+
+def test_dmp_benchmark_reports_every_backend():
+    from coarm.bench import bench_dmp_step
+
+    result = bench_dmp_step(quick=True)
+    backends = ["numba", "numpy"] if HAVE_NUMBA else ["numpy"]
+    assert sorted(result["dmp_step_us_by_backend"]) == sorted(backends)
+    for stats in [result["dmp_step_us"], *result["dmp_step_us_by_backend"].values()]:
+        assert 0.0 < stats["median"] <= stats["p99"]
+    speedup = result["dmp_speedup_vs_movement_primitives"]
+    assert speedup is None or speedup > 0.0
+    assert result["dmp_settings"]["n_basis"] == 161

@@ -863,7 +863,7 @@ def _drive_numpy(state, j, d, a, meta, basis_offset, weights, goals, alpha_z, be
         state[lay["c_cur"]] = 1.0
 
 
-def _step_numpy(state, dt, rate, j, d, a, meta, basis_offset, weights, goals, alpha_z, beta_z, crossfade, psi):
+def _step_numpy(state, dt, rate, j, d, a, meta, basis_offset, weights, goals, alpha_z, beta_z, crossfade, psi, out):
     """One tick of ``dt`` wall seconds at ``rate`` demo seconds per second (NumPy reference)."""
     lay = _layout(d, a)
     c = d + 3 * a
@@ -901,6 +901,34 @@ def _step_numpy(state, dt, rate, j, d, a, meta, basis_offset, weights, goals, al
             eta += (0.5 * k) * p[d:]
             eta /= 1.0 + half
     state[lay["rate"]] = rate
+    _readout_numpy(state, j, d, a, meta, out)
+
+
+def _readout_numpy(state, j, d, a, meta, out):
+    """Fill the read-out buffer: poses (A, 7), velocities (A, 6), scalar rates (S,) (NumPy)."""
+    lay = _layout(d, a)
+    scale = state[lay["rate"]] / meta[j, 0]
+    pose = out[: 7 * a].reshape(a, 7)
+    pose[:, :3] = state[0 : 3 * a].reshape(a, 3)
+    pose[:, 3:] = state[2 * d : 2 * d + 4 * a].reshape(a, 4)
+    velocity = out[7 * a : 13 * a].reshape(a, 6)
+    velocity[:, :3] = scale * state[d : d + 3 * a].reshape(a, 3)
+    velocity[:, 3:] = scale * state[2 * d + 4 * a : 2 * d + 7 * a].reshape(a, 3)
+    out[13 * a :] = scale * state[d + 3 * a : 2 * d]
+
+
+def _readout_loops(state, j, d, a, meta, out):
+    """Scalar-loop twin of :func:`_readout_numpy` (source of the compiled kernel)."""
+    scale = state[4 * d + 13 * a + 2] / meta[j, 0]
+    for arm in range(a):
+        for m in range(3):
+            out[7 * arm + m] = state[3 * arm + m]
+            out[7 * a + 6 * arm + m] = scale * state[d + 3 * arm + m]
+            out[7 * a + 6 * arm + 3 + m] = scale * state[2 * d + 4 * a + 3 * arm + m]
+        for m in range(4):
+            out[7 * arm + 3 + m] = state[2 * d + 4 * arm + m]
+    for i in range(d - 3 * a):
+        out[13 * a + i] = scale * state[d + 3 * a + i]
 
 
 def _quat_log2_short(gw, gx, gy, gz, qw, qx, qy, qz):
@@ -977,7 +1005,7 @@ def _drive_loops(state, j, d, a, meta, basis_offset, weights, goals, alpha_z, be
         state[s_i + 3] = 1.0
 
 
-def _step_loops(state, dt, rate, j, d, a, meta, basis_offset, weights, goals, alpha_z, beta_z, crossfade):
+def _step_loops(state, dt, rate, j, d, a, meta, basis_offset, weights, goals, alpha_z, beta_z, crossfade, out):
     """Scalar-loop twin of :func:`_step_numpy` (source of the compiled kernel)."""
     p0 = 2 * d + 7 * a
     s_i = 4 * d + 13 * a
@@ -1043,6 +1071,7 @@ def _step_loops(state, dt, rate, j, d, a, meta, basis_offset, weights, goals, al
                 for m in range(3):
                     state[e + m] = (state[e + m] + hk * state[o + m]) / den
     state[s_i + 2] = rate
+    _readout_kernel(state, j, d, a, meta, out)
 
 
 _quat_log2_short_kernel = jit(_quat_log2_short)
@@ -1050,6 +1079,7 @@ if _quat_log2_short_kernel is not None:
     # the loop sources call these names; bind them to the compiled versions before compiling
     _quat_log2_short = _quat_log2_short_kernel  # noqa: F811
 _drive_kernel = jit(_drive_loops)
+_readout_kernel = jit(_readout_loops)
 _step_kernel = jit(_step_loops)
 
 
@@ -1073,8 +1103,9 @@ class DMPIntegrator:
     Notes
     -----
     Read-outs (:attr:`position`, :attr:`orientation`, :attr:`scalars`,
-    :attr:`pose`, :attr:`velocity`, ...) return views of preallocated buffers
-    that the next :meth:`step` overwrites: copy what you keep. :meth:`step`
+    :attr:`pose`, :attr:`velocity`, :attr:`scalar_rates`) are read-only views
+    of preallocated buffers that every :meth:`step` refills: copy what you keep
+    (or use :meth:`read_pose` / :meth:`read_velocity` with arrays of your own). :meth:`step`
     allocates nothing in the compiled backend, never compiles and does no I/O;
     the kernels are compiled by :meth:`warm_up` at construction.
     """
@@ -1101,9 +1132,16 @@ class DMPIntegrator:
         self._basis_offset = np.ascontiguousarray(dmps.basis_offset)
         self._state = np.zeros(_state_size(d, a))
         self._psi = np.zeros(2 * int(meta[:, 3].max()) + 1)
-        self._pose = np.zeros((a, 7))
-        self._velocity = np.zeros((a, 6))
-        self._scalar_rates = np.zeros(dmps.n_scalars)
+        # read-out buffer the kernels fill at the end of every step: poses, velocities, scalar rates
+        self._out = np.zeros(13 * a + dmps.n_scalars)
+        self._pose = self._out[: 7 * a].reshape(a, 7)
+        self._velocity = self._out[7 * a : 13 * a].reshape(a, 6)
+        self._scalar_rates = self._out[13 * a :]
+        self._position = self._pose[:, :3]
+        self._orientation = self._pose[:, 3:]
+        self._scalars = self._state[3 * a : d]
+        for view in (self._pose, self._velocity, self._scalar_rates, self._position, self._orientation, self._scalars):
+            view.flags.writeable = False
         self._demo = 0
         self.warm_up()
         self.reset(demo)
@@ -1116,9 +1154,9 @@ class DMPIntegrator:
         scratch[2 * self._d : 2 * self._d + 4 * self._a : 4] = 1.0  # unit quaternions
         scratch[lay["fade"]] = 0.5
         self._run_drive(scratch, 0)
-        self._run_step(scratch, 1e-3, 1.0, 0)
+        self._run_step(scratch, 1e-3, 1.0, 0, self._out.copy())
 
-    def _run_step(self, state, dt, rate, j):
+    def _run_step(self, state, dt, rate, j, out):
         dm = self.dmps
         if self.backend == "numba":
             _step_kernel(
@@ -1135,6 +1173,7 @@ class DMPIntegrator:
                 dm.alpha_z,
                 dm.beta_z,
                 self.settings.crossfade_time,
+                out,
             )
         else:
             _step_numpy(
@@ -1152,7 +1191,15 @@ class DMPIntegrator:
                 dm.beta_z,
                 self.settings.crossfade_time,
                 self._psi,
+                out,
             )
+
+    def _run_readout(self):
+        args = (self._state, self._demo, self._d, self._a, self._meta, self._out)
+        if self.backend == "numba":
+            _readout_kernel(*args)
+        else:
+            _readout_numpy(*args)
 
     def _run_drive(self, state, j):
         """Evaluate the (blended) drive and damping factor at ``state`` into its ``p_cur``/``c_cur`` slots."""
@@ -1201,6 +1248,7 @@ class DMPIntegrator:
         st[lay["rate"]] = 0.0
         self._demo = j
         self._run_drive(st, j)
+        self._run_readout()
 
     def step(self, dt, nu):
         """Advance one tick.
@@ -1218,7 +1266,7 @@ class DMPIntegrator:
         if not nu > 0.0:
             raise InputError(f"speed factor nu must be > 0 (inf halts), got {nu!r}")
         rate = 0.0 if nu == math.inf else 1.0 / nu
-        self._run_step(self._state, float(dt), rate, self._demo)
+        self._run_step(self._state, float(dt), rate, self._demo, self._out)
 
     def switch(self, demo, progress):
         """Change to another demonstration's DMP, keeping the state continuous.
@@ -1258,6 +1306,7 @@ class DMPIntegrator:
         else:
             st[lay["fade"]] = 1.0
             self._run_drive(st, j)
+        self._run_readout()
 
     # -- read-out ------------------------------------------------------------------------
     @property
@@ -1287,50 +1336,46 @@ class DMPIntegrator:
 
     @property
     def position(self):
-        """ndarray, shape (A, 3): commanded positions, metres (view)."""
-        return self._state[0 : 3 * self._a].reshape(self._a, 3)
+        """ndarray, shape (A, 3): commanded positions, metres (read-only view)."""
+        return self._position
 
     @property
     def scalars(self):
-        """ndarray, shape (S,): commanded scalar channels (view)."""
-        return self._state[3 * self._a : self._d]
+        """ndarray, shape (S,): commanded scalar channels (read-only view)."""
+        return self._scalars
 
     @property
     def orientation(self):
-        """ndarray, shape (A, 4): commanded unit quaternions ``[w, x, y, z]`` (view)."""
-        d = self._d
-        return self._state[2 * d : 2 * d + 4 * self._a].reshape(self._a, 4)
+        """ndarray, shape (A, 4): commanded unit quaternions ``[w, x, y, z]`` (read-only view)."""
+        return self._orientation
 
     @property
     def pose(self):
-        """ndarray, shape (A, 7): commanded poses ``[x y z qw qx qy qz]`` (buffer refilled on each read)."""
-        return self.read_pose(self._pose)
+        """ndarray, shape (A, 7): commanded poses ``[x y z qw qx qy qz]`` (read-only buffer)."""
+        return self._pose
 
     def read_pose(self, out):
-        """Write the commanded poses into ``out`` (A, 7) and return it."""
-        out[:, :3] = self.position
-        out[:, 3:] = self.orientation
+        """Copy the commanded poses into ``out`` (A, 7) and return it."""
+        out[...] = self._pose
         return out
 
     @property
     def velocity(self):
-        """ndarray, shape (A, 6): commanded linear (m/s) and angular (rad/s, world frame) velocities."""
-        return self.read_velocity(self._velocity)
+        """ndarray, shape (A, 6): commanded linear (m/s) and angular (rad/s, world frame) velocities.
+
+        ``r z / tau_j`` and ``r eta / tau_j`` with the rate ``r`` of the last step
+        (zero after a halt, a reset or before the first step); read-only buffer.
+        """
+        return self._velocity
 
     def read_velocity(self, out):
-        """Write the commanded velocities ``r z / tau_j``, ``r eta / tau_j`` into ``out`` (A, 6)."""
-        d, a = self._d, self._a
-        scale = self._state[self._lay["rate"]] / self._meta[self._demo, 0]
-        np.multiply(self._state[d : d + 3 * a].reshape(a, 3), scale, out=out[:, :3])
-        np.multiply(self._state[2 * d + 4 * a : 2 * d + 7 * a].reshape(a, 3), scale, out=out[:, 3:])
+        """Copy the commanded velocities into ``out`` (A, 6) and return it."""
+        out[...] = self._velocity
         return out
 
     @property
     def scalar_rates(self):
-        """ndarray, shape (S,): commanded rates of the scalar channels, units per second."""
-        d, a = self._d, self._a
-        scale = self._state[self._lay["rate"]] / self._meta[self._demo, 0]
-        np.multiply(self._state[d + 3 * a : 2 * d], scale, out=self._scalar_rates)
+        """ndarray, shape (S,): commanded rates of the scalar channels, units per second (read-only buffer)."""
         return self._scalar_rates
 
     def get_state(self):
