@@ -107,11 +107,14 @@ FORMAT_VERSION = 1
 class DMPSettings(SettingsBase):
     """Settings of follower DMP fitting and online integration.
 
-    The default time resolution, 8 basis functions per second (one every
-    0.125 s of demonstration), resolves the fastest features of hand-guided
-    motion (a 0.5 s reach, a grasper closing in a few tenths of a second) while
-    leaving ~16 samples per basis function at 125 Hz, so the least squares are
-    well determined; see the module docstring for the formulation.
+    ``basis_per_second`` is a time resolution: the default 8 (one basis
+    function every 0.125 s of demonstration) resolves the fastest features of
+    hand-guided motion -- a grasper closing in 0.4 s, a 0.6 s reach -- while
+    leaving ~16 samples per basis function at 125 Hz (~4 at 30 Hz), so the
+    least squares stay well determined. Measured on 20 s demonstrations with
+    such graspers: 6 per second leaves the grasper at 0.6-0.9 % of its range
+    (RMS), too close to a 1 % target; 8 per second gives 0.15 %, with 0.02 mm
+    and 0.005 degrees of path error; 4 per second 2-2.6 %.
     """
 
     basis_per_second: float = setting(
