@@ -29,6 +29,30 @@ MIN_SAMPLES = 10
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
 
 
+def _num(x):
+    """A number for a message: the shortest repr of the float, never a NumPy scalar repr."""
+    return repr(float(x))
+
+
+def quaternion_norm_problem(norm, arm, unit_tolerance=UNIT_TOLERANCE):
+    """Why a quaternion of norm ``norm`` is refused, or None when it is within ``unit_tolerance`` of unit.
+
+    Parameters
+    ----------
+    norm : float
+        Euclidean norm of ``[qw, qx, qy, qz]``.
+    arm : str
+        Arm name, for the message.
+    unit_tolerance : float
+    """
+    if abs(norm - 1.0) <= unit_tolerance:
+        return None
+    q = ", ".join(f"{arm}.{c}" for c in POSE_CHANNELS[3:])
+    if norm == 0.0:
+        return f"quaternion ({q}) is zero: it is no rotation"
+    return f"quaternion ({q}) has norm {norm:.6g}, not unit within {unit_tolerance:g}; is the order w, x, y, z?"
+
+
 def _check_arm_name(name):
     if not isinstance(name, str) or not _NAME.match(name):
         raise InputError(
@@ -214,19 +238,25 @@ def validate_demonstration(
     n = len(t)
     bad = np.flatnonzero(~np.isfinite(t))
     if len(bad):
-        raise demo._error(f"time stamp {t[bad[0]]!r} is not a finite number", bad[0], "t")
+        raise demo._error(f"time stamp {_num(t[bad[0]])} is not a finite number", bad[0], "t")
     step = np.diff(t)
     bad = np.flatnonzero(step <= 0.0)
     if len(bad):
         i = bad[0] + 1
         what = "repeats" if step[bad[0]] == 0.0 else "goes back from"
         raise demo._error(
-            f"time {t[i]!r} {what} the previous sample's {t[i - 1]!r}: time stamps must increase strictly",
+            f"time {_num(t[i])} {what} the previous sample's {_num(t[i - 1])}: time stamps must increase strictly",
             i,
             "t",
         )
     if n < min_samples:
-        raise demo._error(f"has {n} samples, fewer than the {min_samples} needed to fit it", 0 if n else None)
+        file, line = demo.where(0) if n else (demo.source, None)
+        raise InputError(
+            f"demo {demo.label!r} has {n} samples, fewer than the {min_samples} needed to fit it",
+            file=file,
+            line=line,
+            column="demo",
+        )
     names = list(demo.arms) if arm_names is None else list(arm_names)
     arms = {}
     for name in names:
@@ -239,22 +269,13 @@ def validate_demonstration(
         finite = np.isfinite(pose)
         if not finite.all():
             i, c = np.argwhere(~finite)[0]
-            raise demo._error(
-                f"{pose[i, c]!r} is not a finite number", i, f"{name}.{POSE_CHANNELS[c]}"
-            )
-        norm = np.linalg.norm(pose[:, 3:], axis=1)
+            raise demo._error(f"{_num(pose[i, c])} is not a finite number", i, f"{name}.{POSE_CHANNELS[c]}")
+        with np.errstate(over="ignore"):  # a norm of 1e200 overflows to inf: refused below, without a warning
+            norm = np.linalg.norm(pose[:, 3:], axis=1)
         off = np.abs(norm - 1.0) > unit_tolerance
         if off.any():
             i = int(np.flatnonzero(off)[0])
-            q = ", ".join(f"{name}.{c}" for c in POSE_CHANNELS[3:])
-            if norm[i] == 0.0:
-                why = f"quaternion ({q}) is zero: it is no rotation"
-            else:
-                why = (
-                    f"quaternion ({q}) has norm {norm[i]:.6g}, not unit within {unit_tolerance:g}; "
-                    "is the order w, x, y, z?"
-                )
-            raise demo._error(why, i, f"{name}.qw")
+            raise demo._error(quaternion_norm_problem(float(norm[i]), name, unit_tolerance), i, f"{name}.qw")
         # rescale only what is measurably off unit, so unit input is kept bit for bit
         scale = np.where(np.abs(norm - 1.0) > 1e-12, norm, 1.0)
         pose[:, 3:] = make_sign_continuous(pose[:, 3:] / scale[:, None])
@@ -265,7 +286,7 @@ def validate_demonstration(
                 raise demo._error(f"channel {name}.{key} has shape {v.shape}, expected ({n},)")
             bad = np.flatnonzero(~np.isfinite(v))
             if len(bad):
-                raise demo._error(f"{v[bad[0]]!r} is not a finite number", bad[0], f"{name}.{key}")
+                raise demo._error(f"{_num(v[bad[0]])} is not a finite number", bad[0], f"{name}.{key}")
             scalars[key] = v
         arms[name] = ArmTrajectory(pose=pose, scalars=scalars)
     lines = None if demo.lines is None else np.asarray(demo.lines, dtype=np.int64)
