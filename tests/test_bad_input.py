@@ -33,6 +33,9 @@ from coarm.io import (
     write_npz,
 )
 
+# a warning is a second line on the user's stderr: none may escape
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
+
 REPO = Path(__file__).resolve().parents[1]
 ARMS = ("leader", "follower")
 POSE_COLUMNS = [f"{a}.{c}" for a in ARMS for c in POSE_CHANNELS]
@@ -178,7 +181,7 @@ def test_wrong_delimiter(kind, tmp_path, sep, word):
 def test_wrong_delimiter_in_data_rows_only(kind, tmp_path):
     path, lines = VALID[kind](tmp_path)
     lines[3] = lines[3].replace(",", ";")
-    expect_error(READ[kind], write_lines(path, lines), 4, None, "row has 1 cells", "';'")
+    expect_error(READ[kind], write_lines(path, lines), 4, None, "row has 1 cell,", "';'")
 
 
 def test_utf8_bom_is_accepted(kind, tmp_path):
@@ -560,7 +563,7 @@ def test_leader_zero_norm_quaternion(tmp_path):
     path, lines = leader_file(tmp_path)
     for c in ("qw", "qx", "qy", "qz"):
         set_cell(lines, 7, f"leader.{c}", "0")
-    expect_error(read_leader_stream, write_lines(path, lines), 7, "leader.qw", "zero", "empty cells")
+    expect_error(read_leader_stream, write_lines(path, lines), 7, "leader.qw", "zero", "missing reading")
 
 
 def test_leader_far_from_unit_quaternion(tmp_path):

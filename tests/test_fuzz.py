@@ -20,6 +20,7 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -33,6 +34,9 @@ from coarm.io import (
     write_leader_stream_csv,
     write_npz,
 )
+
+# a warning is a second line on the user's stderr: none may escape
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
 
 _EXAMPLES = os.environ.get("COARM_FUZZ_EXAMPLES")
 FUZZ = settings(
@@ -321,7 +325,7 @@ def test_npz_swapped_and_renamed_members(compress, data):
     if result is not None:
         # every member arrived under its own name with its own content
         by_name = dict(zip(names, blobs))
-        for key, value in result.items():
+        for key in result:
             assert np.lib.format.MAGIC_PREFIX == by_name[key + ".npy"][:6]
 
 

@@ -23,7 +23,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..demonstrations import MIN_SAMPLES, UNIT_TOLERANCE, ArmTrajectory, Demonstration, DemonstrationSet, Task
+from ..demonstrations import (
+    MIN_SAMPLES,
+    UNIT_TOLERANCE,
+    ArmTrajectory,
+    Demonstration,
+    DemonstrationSet,
+    Task,
+    quaternion_norm_problem,
+)
 from ..errors import InputError
 from ..geometry import POSE_CHANNELS
 from .atomic import atomic_open
@@ -43,55 +51,151 @@ def _read_text(path):
             raw = f.read()
     except OSError as e:
         raise InputError(f"cannot read: {e.strerror}", file=path) from None
-    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
-        raise InputError("is UTF-16 encoded; save it as UTF-8 (plain) CSV", file=path)
-    if b"\x00" in raw[:4096]:
-        raise InputError("is not a text file (it contains NUL bytes)", file=path)
+    problem = _encoding_problem(raw)
+    if problem:
+        raise InputError(problem, file=path)
     try:
         # utf-8-sig drops the byte-order mark spreadsheet programs write
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
-        line = raw[: e.start].count(b"\n") + 1
-        raise InputError(f"byte {raw[e.start]:#04x} is not UTF-8 text", file=path, line=line) from None
+        line, column = _locate_byte(raw, e.start)
+        raise InputError(
+            f"byte {raw[e.start]:#04x} is not UTF-8 text; save the file as UTF-8 (it may be Latin-1 or Windows-1252)",
+            file=path,
+            line=line,
+            column=column,
+        ) from None
+
+
+def _encoding_problem(raw):
+    """Why ``raw`` is plainly not UTF-8 text (UTF-16, UTF-32, binary), or None."""
+    save = "save it as UTF-8 (plain) CSV"
+    if raw.startswith((b"\xff\xfe\x00\x00", b"\x00\x00\xfe\xff")):
+        return f"is UTF-32 encoded; {save}"
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+        return f"is UTF-16 encoded; {save}"
+    head = raw[:4096]
+    if b"\x00" not in head:
+        return None
+    # UTF-16 text without a byte-order mark: every other byte of a CSV's ASCII is NUL
+    for half in (head[0::2], head[1::2]):
+        if len(half) >= 2 and half.count(0) >= 0.9 * len(half):
+            return f"is UTF-16 encoded (without a byte-order mark); {save}"
+    return "is not a text file (it contains NUL bytes)"
+
+
+def _line_breaks(raw):
+    return raw.count(b"\n") + raw.count(b"\r") - raw.count(b"\r\n")
+
+
+def _locate_byte(raw, at):
+    """Editor line and column name of byte offset ``at``; the column by counting commas, None if unknown."""
+    line = _line_breaks(raw[:at]) + 1
+    start = max(raw.rfind(b"\n", 0, at), raw.rfind(b"\r", 0, at)) + 1
+    # the header is the first line that is not blank
+    first = len(raw) - len(raw.lstrip())
+    head_start = max(raw.rfind(b"\n", 0, first), raw.rfind(b"\r", 0, first)) + 1
+    head_end = min(k for k in (raw.find(b"\n", first), raw.find(b"\r", first), len(raw)) if k >= 0)
+    if at < head_end:
+        return line, None
+    try:
+        header = next(csv.reader([raw[head_start:head_end].decode("utf-8-sig")]))
+    except (UnicodeDecodeError, csv.Error, StopIteration):
+        return line, None
+    cells_before = raw[start:at].count(b",")
+    return line, _column_name([h.strip() for h in header], cells_before) if cells_before < len(header) else None
+
+
+def _column_name(header, k):
+    """Name of column ``k`` for a message; a column the header leaves unnamed by its position."""
+    return header[k] or f"#{k + 1} (unnamed in the header)"
+
+
+#: Separators people use instead of commas, named for messages.
+_SEPARATORS = {";": "semicolons", "\t": "tabs", "|": "'|' characters"}
+
+
+def _plural(n, word):
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+def _csv_problem(error):
+    text = str(error)
+    if "unexpected end of data" in text:
+        return "a quoted cell is never closed: is a closing quote missing?"
+    if "expected after" in text:
+        return f"text after a closing quote: a quoted cell must end at a comma ({text})"
+    return f"not valid CSV: {text}"
 
 
 def _rows(path, text):
-    """Header and data rows, each row with its line number; blank lines skipped."""
+    """Header and data rows, each row with the line it starts on; blank lines skipped.
+
+    Returns
+    -------
+    header : list of str
+    header_line : int
+    rows : list of list of str
+    lines : ndarray of int, shape (len(rows),)
+    """
     if not text.strip():
         raise InputError("file is empty", file=path)
-    reader = csv.reader(io.StringIO(text, newline=""))
+    # strict: a malformed quote is an error, not a silently merged cell
+    reader = csv.reader(io.StringIO(text, newline=""), strict=True, skipinitialspace=True)
+    header, header_line = None, None
+    rows, lines = [], []
+    end = 0  # last physical line read
     try:
-        header = next(reader)
-        while not any(c.strip() for c in header):
-            header = next(reader)
-        header_line = reader.line_num
-        rows, lines = [], []
         for row in reader:
-            if not row or (len(row) == 1 and not row[0].strip()):
-                continue
-            rows.append(row)
-            lines.append(reader.line_num)
+            start, end = end + 1, reader.line_num
+            if (len(row) <= 1 or not row[0].strip()) and not any(c.strip() for c in row):
+                continue  # a blank line, or a row of empty cells
+            if end != start:
+                # no cell of a coarm file holds a line break: this is a quote left open
+                raise InputError(
+                    f"a quoted cell runs from here to line {end}: is a closing quote missing?", file=path, line=start
+                )
+            if header is None:
+                header, header_line = row, start
+            else:
+                rows.append(row)
+                lines.append(start)
     except csv.Error as e:
-        raise InputError(f"not valid CSV: {e}", file=path, line=reader.line_num) from None
+        raise InputError(_csv_problem(e), file=path, line=end + 1) from None
+    if header is None:
+        raise InputError("file is empty (it holds only empty cells)", file=path)
     header = [h.strip() for h in header]
-    if len(header) == 1 and any(sep in header[0] for sep in ";\t|"):
-        sep = next(s for s in ";\t|" if s in header[0])
-        raise InputError(
-            f"is not comma-separated: the header is one column holding {sep!r}; coarm reads comma-separated CSV",
-            file=path,
-            line=header_line,
-        )
+    if len(header) == 1:
+        for sep, name in _SEPARATORS.items():
+            if sep in header[0]:
+                raise InputError(
+                    f"is not comma-separated: its header is one column with {name} in it; "
+                    "coarm reads comma-separated CSV",
+                    file=path,
+                    line=header_line,
+                )
     seen = set()
     for h in header:
         if h in seen and h:
             raise InputError("column appears twice in the header", file=path, line=header_line, column=h)
         seen.add(h)
+    n = len(header)
     for row, line in zip(rows, lines):
-        if len(row) != len(header):
-            raise InputError(
-                f"row has {len(row)} cells, the header has {len(header)}", file=path, line=line
-            )
+        if len(row) != n:
+            raise _row_length_error(path, line, header, row)
     return header, header_line, rows, np.asarray(lines, dtype=np.int64)
+
+
+def _row_length_error(path, line, header, row):
+    n, k = len(header), len(row)
+    said = f"row has {_plural(k, 'cell')}, the header has {n}"
+    if k > n:
+        return InputError(f"{said}: an unquoted ',' in a cell, or one ',' too many?", file=path, line=line)
+    if k == 1:
+        sep = next((s for s in _SEPARATORS if s in row[0]), None)
+        if sep is not None:
+            return InputError(f"{said}: is it separated by {sep!r} instead of ','?", file=path, line=line)
+    return InputError(f"{said}: no cell for this column", file=path, line=line, column=_column_name(header, k))
 
 
 def _arms_in_header(header):
@@ -121,6 +225,10 @@ def _require_arm(path, header_line, arms, name):
 def _numbers(path, rows, lines, col_index, col_name, missing_ok=False):
     """One column as floats, with the first bad cell located by line."""
     cells = [r[col_index].strip() for r in rows]
+    if "_" in "".join(cells):
+        # Python and NumPy read "1_000" as 1000; no CSV writer does, so it is a typo, not a number
+        k = next(k for k, c in enumerate(cells) if "_" in c)
+        raise InputError(f"{cells[k][:40]!r} is not a number", file=path, line=int(lines[k]), column=col_name)
     try:
         values = np.array(cells, dtype=float)
     except ValueError:
@@ -261,18 +369,23 @@ class LeaderStream:
     lines: np.ndarray | None = None
 
 
-def read_leader_stream_csv(path, leaders=("leader",)):
+def read_leader_stream_csv(path, leaders=("leader",), unit_tolerance=UNIT_TOLERANCE):
     """Read a leader stream: ``t`` and every leader arm's pose columns; other columns ignored.
 
-    Missing readings (an empty cell, ``nan``, ``inf``) are kept as NaN: a live
-    stream drops samples and the controller must hold through them. Anything
-    else that is not a number is an error.
+    Missing readings (an empty cell, ``nan``, ``inf``, ``NA``) are kept as NaN: a
+    live stream drops samples and the controller must hold through them. Anything
+    else that is not a number is an error, and so is a quaternion that is zero or
+    not unit within ``unit_tolerance`` (one within it is normalized), as in a
+    demonstration. Time stamps are kept in file order, repeats and steps back
+    included: the controller ignores such ticks and counts them.
 
     Parameters
     ----------
     path : str or os.PathLike
     leaders : sequence of str
         Leader arm names, as in the model.
+    unit_tolerance : float, optional
+        Quaternions within this of unit norm are normalized, others rejected.
 
     Returns
     -------
@@ -292,8 +405,9 @@ def read_leader_stream_csv(path, leaders=("leader",)):
     t = _numbers(path, rows, lines, header.index("t"), "t")
     bad = np.flatnonzero(~np.isfinite(t))
     if len(bad):
-        raise InputError(f"time stamp {t[bad[0]]!r} is not a finite number", file=path,
-                         line=int(lines[bad[0]]), column="t")
+        raise InputError(
+            f"time stamp {float(t[bad[0]])!r} is not a finite number", file=path, line=int(lines[bad[0]]), column="t"
+        )
     blocks = []
     for name in leaders:
         _require_arm(path, header_line, arms, name)
@@ -303,6 +417,23 @@ def read_leader_stream_csv(path, leaders=("leader",)):
         ]
     states = np.concatenate(blocks, axis=1)
     states[~np.isfinite(states)] = np.nan
+    for a, name in enumerate(leaders):
+        q = states[:, 7 * a + 3 : 7 * a + 7]  # a view: normalized in place
+        with np.errstate(over="ignore"):  # a norm of 1e200 overflows to inf: refused below, without a warning
+            norm = np.linalg.norm(q, axis=1)
+        off = np.abs(norm - 1.0) > unit_tolerance  # False where a reading is missing (NaN)
+        if off.any():
+            i = int(np.flatnonzero(off)[0])
+            why = quaternion_norm_problem(float(norm[i]), name, unit_tolerance)
+            raise InputError(
+                f"{why} (leave the cells empty to mark a missing reading)",
+                file=path,
+                line=int(lines[i]),
+                column=f"{name}.qw",
+            )
+        # rescale only what is measurably off unit, so unit input is kept bit for bit
+        rescale = np.abs(norm - 1.0) > 1e-12
+        q[rescale] /= norm[rescale, None]
     return LeaderStream(t=t, states=states, leaders=tuple(leaders), source=path, lines=lines)
 
 
