@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from coarm import ArmTrajectory, Demonstration, DemonstrationSet, InputError, ModelFileError
@@ -92,7 +92,9 @@ def _check_csv_outcome(kind, raw):
         if e.line is not None:
             assert 1 <= e.line <= _line_count(raw), (e.line, _line_count(raw))
         assert e.column is None or (isinstance(e.column, str) and e.column)
+        event("refused")
         return None
+    event("accepted")
     if kind == "demos":
         assert isinstance(result, DemonstrationSet) and len(result) >= 1
         for d in result:
@@ -239,7 +241,9 @@ def _check_npz_outcome(raw):
     except ModelFileError as e:
         text = str(e)
         assert "\n" not in text and text.startswith(f"{path}: "), text
+        event("refused")
         return None
+    event("accepted")
     assert isinstance(result, dict)
     # a result must be exactly what numpy reads from the same archive, bit for bit
     with np.load(path, allow_pickle=False) as ref:
@@ -333,25 +337,39 @@ DESCRS = st.sampled_from(["<f8", ">f8", "<i4", "|u1", "|b1", "<U3", "|S2", "<c16
 DIMS = st.one_of(st.integers(0, 5), st.integers(-3, 2**64), st.sampled_from([10**9, 2**31, 2**62]))
 
 
+def _declared_size(descr, shape):
+    """Bytes the header declares, or None if numpy would not make sense of it."""
+    try:
+        return int(np.prod(shape, dtype=object)) * np.lib.format.descr_to_dtype(descr).itemsize
+    except Exception:  # any header numpy cannot read: the reader must refuse it
+        return None
+
+
 @FUZZ
 @given(
     descr=DESCRS | st.lists(st.tuples(st.sampled_from(["a", "b"]), DESCRS), min_size=1, max_size=2),
     shape=st.lists(DIMS, max_size=3).map(tuple) | st.sampled_from([None, 3, (1.5,), "(2,)"]),
     fortran=st.sampled_from([False, True, 0, "no"]),
-    data=st.binary(max_size=200) | st.integers(0, 40).map(lambda n: bytes(range(n))),
+    size=st.sampled_from(["declared", "declared", "random"]),
     version=st.sampled_from([(1, 0), (2, 0)]),
     compress=st.booleans(),
+    data=st.data(),
 )
-def test_npz_crafted_member_headers(descr, shape, fortran, data, version, compress):
+def test_npz_crafted_member_headers(descr, shape, fortran, size, version, compress, data):
     header = repr({"descr": descr, "fortran_order": fortran, "shape": shape})
     text = header.encode("latin1")
     size_bytes = 2 if version == (1, 0) else 4
     text += b" " * (-(len(text) + 7 + size_bytes) % 64) + b"\n"
-    member = b"\x93NUMPY" + bytes(version) + len(text).to_bytes(size_bytes, "little") + text + data
+    declared = _declared_size(descr, shape) if isinstance(shape, tuple) else None
+    if size == "declared" and declared is not None and 0 <= declared <= 4096:
+        payload = data.draw(st.binary(min_size=declared, max_size=declared))  # the size matches: it may be read
+    else:
+        payload = data.draw(st.binary(max_size=200))
+    member = b"\x93NUMPY" + bytes(version) + len(text).to_bytes(size_bytes, "little") + text + payload
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED) as z:
         z.writestr("a.npy", member)
     result = _check_npz_outcome(buf.getvalue())
     if result is not None:
         a = result["a"]
-        assert a.shape == shape and a.nbytes == len(data)
+        assert a.shape == shape and a.nbytes == len(payload) and a.flags.writeable
