@@ -1034,14 +1034,29 @@ def test_atomic_disk_full_is_an_error_naming_the_file(tmp_path):
     assert out.read_text() == "old\n" and _listing(tmp_path) == ["out.csv"]
 
 
-def test_atomic_rename_failure_is_an_error_naming_the_file(tmp_path):
+def test_atomic_destination_is_a_folder(tmp_path):
     out = tmp_path / "out"
-    out.mkdir()  # a folder where the file should go: the rename fails
+    out.mkdir()
     with pytest.raises(InputError) as info:
         with atomic_open(out) as f:
             f.write("x")
-    assert info.value.file == str(out) and "cannot write" in info.value.message
+    assert info.value.file == str(out) and "is a folder" in info.value.message
     assert _listing(tmp_path) == ["out"] and _listing(out) == []
+
+
+def test_atomic_rename_failure_is_an_error_naming_the_file(tmp_path, monkeypatch):
+    out = tmp_path / "out.csv"
+    out.write_text("old\n")
+
+    def refuse(src, dst):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(os, "replace", refuse)
+    with pytest.raises(InputError) as info:
+        with atomic_open(out) as f:
+            f.write("new\n")
+    assert info.value.file == str(out) and info.value.message == "cannot write: Permission denied"
+    assert out.read_text() == "old\n" and _listing(tmp_path) == ["out.csv"]
 
 
 def test_atomic_missing_folder(tmp_path):

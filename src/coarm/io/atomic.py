@@ -18,6 +18,9 @@ from ..errors import InputError
 def atomic_path(path):
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
 
+    The new file gets the permissions an ordinary ``open(path, "w")`` would give
+    it: those of the file it replaces, or the default for a new file (umask).
+
     Parameters
     ----------
     path : str or os.PathLike
@@ -27,21 +30,48 @@ def atomic_path(path):
     ------
     tmp : str
         Where to write. Removed if the block raises.
+
+    Raises
+    ------
+    InputError
+        The folder does not exist, the destination is a folder, or the file
+        system refuses (full disk, no permission): naming ``path``.
     """
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
-        raise InputError(f"cannot write {path}: folder {folder} does not exist")
+        raise InputError(f"cannot write: folder {folder} does not exist", file=path)
+    if os.path.isdir(path):
+        raise InputError("cannot write: is a folder", file=path)
     base = os.path.basename(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{base}.", suffix=".part", dir=folder)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{base}.", suffix=".part", dir=folder)
+    except OSError as e:
+        raise InputError(f"cannot write: {e.strerror or e}", file=path) from None
     os.close(fd)
     try:
         yield tmp
+        # mkstemp makes the file private (0600); give it the mode a plain open() would
+        os.chmod(tmp, _mode_for(path))
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(e, OSError):
+            raise InputError(f"cannot write: {e.strerror or e}", file=path) from e
         raise
+
+
+def _mode_for(path):
+    """Permission bits for a file written at ``path``: the old file's, or 0o666 less the umask."""
+    try:
+        return os.stat(path).st_mode & 0o7777
+    except OSError:
+        pass
+    # the umask can only be read by setting it; 0o022 in between is the usual value anyway
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
 
 
 @contextlib.contextmanager
