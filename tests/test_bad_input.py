@@ -196,6 +196,16 @@ def test_utf8_bom_is_accepted(kind, tmp_path):
         assert np.array_equal(plain.t, with_bom.t) and np.array_equal(plain.states, with_bom.states)
 
 
+def test_utf8_bom_keeps_lines_and_first_column(kind, tmp_path):
+    # the byte-order mark must not become part of the first column's name
+    path, lines = VALID[kind](tmp_path)
+    column = FIRST_DATA_COLUMN[kind]
+    assert lines[0].startswith(column + ",")
+    set_cell(lines, 4, column, "")
+    path.write_bytes(b"\xef\xbb\xbf" + "\r\n".join(lines).encode() + b"\r\n")
+    expect_error(READ[kind], path, 4, column, "empty")
+
+
 @pytest.mark.parametrize("encoding", ["utf-16", "utf-16-le", "utf-16-be", "utf-32"])
 def test_utf16_is_refused(kind, tmp_path, encoding):
     path, _ = VALID[kind](tmp_path)
@@ -631,6 +641,11 @@ def assert_fails_cleanly(result, *outputs):
 
 def convert(*args):
     return run_coarm(["convert", *args], launcher=("-c", _CONVERT))
+
+
+def test_cli_harness_runs_the_installed_command_line():
+    r = run_coarm(["--version"])
+    assert r.returncode == 0 and r.stdout.startswith("coarm "), r.stderr
 
 
 def test_cli_harness_passes_a_good_file(tmp_path):
