@@ -10,6 +10,12 @@ of an arm is a scalar channel. Columns of arms the task does not name, and
 columns without a dot other than ``demo`` and ``t``, are ignored. Rows of one
 demonstration need not be contiguous but must be in increasing ``t``.
 
+Files are UTF-8 (a byte-order mark, as spreadsheet programs write, is
+accepted; UTF-16 is refused by name), comma-separated, with any line ends.
+Blank lines and rows of empty cells are skipped but counted. Quoting is
+strict: a quote left open or text after a closing quote is an error, never a
+silently merged cell.
+
 Every problem is reported as one :class:`~coarm.errors.InputError` naming the
 file, the line as an editor counts it (header = line 1) and the column.
 """
