@@ -130,8 +130,14 @@ def read_npz(path):
             except ModelFileError:
                 raise
             except _DAMAGE as e:
-                raise ModelFileError(f"{path}: member {key!r} is damaged ({type(e).__name__}: {e})") from None
+                raise ModelFileError(f"{path}: member {key!r} is damaged ({_kind(e)}: {e})") from None
     return out
+
+
+def _kind(error):
+    """``zlib.error``, ``zipfile.BadZipFile``, ``ValueError``: what went wrong, for a message."""
+    cls = type(error)
+    return cls.__name__ if cls.__module__ == "builtins" else f"{cls.__module__}.{cls.__name__}"
 
 
 def _read_member(archive, info, where):
@@ -149,7 +155,7 @@ def _read_member(archive, info, where):
         try:
             shape, fortran_order, dtype = _NPY_HEADER_READERS[version](f)
         except Exception as e:  # numpy's header parser raises ValueError, SyntaxError, TokenError, ...
-            raise bad(f"has a damaged .npy header ({type(e).__name__}: {e})") from None
+            raise bad(f"has a damaged .npy header ({_kind(e)}: {e})") from None
         if dtype.hasobject:
             raise bad("holds Python objects; coarm never unpickles a model file")
         if dtype.itemsize == 0 or any(n < 0 for n in shape):
