@@ -49,10 +49,6 @@ def atomic_path(path):
     except OSError as e:
         raise InputError(f"cannot write: {e.strerror or e}", file=path) from None
     os.close(fd)
-    # mkstemp makes the file private (0600); give it the mode a plain open() would
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
     try:
         yield tmp
         # mkstemp makes the file private (0600); give it the mode a plain open() would
