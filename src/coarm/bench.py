@@ -151,7 +151,7 @@ def synthetic_demonstrations(n_demos=PAPER_DEMOS, rate=PAPER_RATE, seed=0, noise
 
 
 def execution_windows(
-    demonstrations, n_windows, window=3, period=None, speed=(0.5, 2.0), noise=5e-4, angle_noise=np.deg2rad(0.5), seed=0
+    demonstrations, n_windows, window=3, period=None, speed=(0.5, 2.0), noise=5e-4, angle_noise=None, seed=0
 ):
     """Sliding windows taken from simulated executions of the demonstrations.
 
@@ -173,8 +173,8 @@ def execution_windows(
         Range of operator speeds relative to the demonstration.
     noise : float
         Standard deviation of position noise per axis, metres.
-    angle_noise : float
-        Standard deviation of orientation noise per axis, radians.
+    angle_noise : float, optional
+        Standard deviation of orientation noise per axis, radians (default 0.5 deg).
     seed : int
 
     Returns
@@ -186,6 +186,7 @@ def execution_windows(
         Demo time of the newest sample of each window, seconds.
     """
     rng = np.random.default_rng(seed)
+    angle_noise = np.deg2rad(0.5) if angle_noise is None else float(angle_noise)
     period = demonstrations.sample_period if period is None else float(period)
     leaders = demonstrations.task.leaders
     n_arms = len(leaders)
@@ -215,3 +216,350 @@ def execution_windows(
             block = np.concatenate([pos, quat], axis=1).reshape(len(rows), window, 7)
             out[rows, :, 7 * a : 7 * a + 7] = block
     return out, demo.astype(np.int64), newest
+
+
+# -- hierarchical database and recognition benchmarks ---------------------------------------------
+
+
+def _scaled_demonstrations(scale, demonstrations=None):
+    """The given set at scale 1, else synthetic demonstrations, ``4 * scale`` of them."""
+    if demonstrations is not None and scale == 1:
+        return demonstrations
+    return synthetic_demonstrations(n_demos=PAPER_DEMOS * scale, seed=scale)
+
+
+def _percentiles_us(ns):
+    ns = np.asarray(ns, dtype=float)
+    return {"median": float(np.median(ns) / 1e3), "p99": float(np.percentile(ns, 99) / 1e3), "n": int(len(ns))}
+
+
+def tree_shape(database):
+    """Shape of a database and how finely its leaves resolve the phase.
+
+    Returns
+    -------
+    dict
+        :meth:`~coarm.database.HierarchicalDatabase.describe` plus
+        ``leaf_phase_span``: for every run of consecutive samples of one
+        demonstration inside one last-level node, its duration as a fraction of
+        the demonstration's (median and 90th percentile over runs, and the
+        median weighted by samples: dwells make long runs whatever the leaf size).
+    """
+    info = database.describe()
+    last = database.level_nodes(-1)
+    node = np.empty(database.n_samples, np.int64)
+    node[database.sample_original] = database.sample_nodes(-1)
+    demo = np.empty(database.n_samples, np.int64)
+    demo[database.sample_original] = database.sample_demo
+    elapsed = np.empty(database.n_samples)
+    elapsed[database.sample_original] = database.sample_elapsed
+    # runs: maximal stretches of input order with one demo and one last-level node
+    new_run = np.ones(database.n_samples, bool)
+    new_run[1:] = (node[1:] != node[:-1]) | (demo[1:] != demo[:-1])
+    starts = np.flatnonzero(new_run)
+    ends = np.concatenate([starts[1:], [database.n_samples]]) - 1
+    span = (elapsed[ends] - elapsed[starts]) / database.demo_durations[demo[starts]]
+    size = ends - starts + 1
+    order = np.argsort(span)
+    weighted = span[order][np.searchsorted(np.cumsum(size[order]), 0.5 * size.sum())]
+    info["leaf_phase_span"] = {
+        "median": float(np.median(span)),
+        "p90": float(np.percentile(span, 90)),
+        "sample_weighted_median": float(weighted),
+    }
+    info["last_level_range"] = [last.start, last.stop]
+    return info
+
+
+def database_build_benchmark(scales=(1, 10), repeats=5, quick=False, demonstrations=None, settings=None):
+    """Build time and peak memory of the hierarchical database.
+
+    Parameters
+    ----------
+    scales : sequence of int
+        1 = paper scale (four synthetic demonstrations, about 11 000 samples, or
+        ``demonstrations``), 10 = ten times the samples (40 demonstrations).
+    repeats : int
+        Builds timed per scale; the median is reported.
+    quick : bool
+        Paper scale only, two builds.
+    demonstrations : DemonstrationSet, optional
+        Used at scale 1 instead of the synthetic set.
+    settings : DatabaseSettings, optional
+
+    Returns
+    -------
+    dict
+        Per scale (``"1x"``, ``"10x"``): ``samples``, ``build_s`` {median, min},
+        ``peak_mib`` (tracemalloc peak of one build, inputs excluded),
+        ``bytes_per_sample``, ``levels``, ``last_level_nodes``.
+    """
+    from .database import database_from_demonstrations
+
+    if quick:
+        scales, repeats = (1,), 2
+    out = {}
+    for scale in scales:
+        demos = _scaled_demonstrations(scale, demonstrations)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            db = database_from_demonstrations(demos, settings)
+            times.append(time.perf_counter() - t0)
+        tracemalloc.start()
+        database_from_demonstrations(demos, settings)
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        out[f"{scale}x"] = {
+            "samples": db.n_samples,
+            "build_s": {"median": float(np.median(times)), "min": float(np.min(times))},
+            "peak_mib": peak / 2**20,
+            "bytes_per_sample": peak / db.n_samples,
+            "levels": db.n_levels,
+            "last_level_nodes": len(db.level_nodes(-1)),
+        }
+    return out
+
+
+def recognition_benchmark(scales=(1, 10), window=3, n_windows=5000, quick=False, demonstrations=None, settings=None):
+    """Latency of one hierarchical search (the call the online recognizer makes every tick).
+
+    Windows come from :func:`execution_windows` (operator speed 0.5-2x, noise
+    0.5 mm / 0.5 deg). Each call is timed alone with ``perf_counter_ns``.
+
+    Parameters
+    ----------
+    scales : sequence of int
+    window : int
+    n_windows : int
+    quick : bool
+        Paper scale only, 300 windows.
+    demonstrations : DemonstrationSet, optional
+        Used at scale 1 instead of the synthetic set.
+    settings : RecognitionSettings, optional
+        ``window`` overrides its window.
+
+    Returns
+    -------
+    dict
+        Per scale: ``recognition_us`` {median, p99, n}, ``backend``,
+        ``kept_nodes`` (median over windows of the nodes kept on all levels),
+        ``last_level_nodes``.
+    """
+    from .database import database_from_demonstrations
+    from .recognition import HierarchicalSearch, RecognitionSettings
+
+    if quick:
+        scales, n_windows = (1,), 300
+    settings = (RecognitionSettings() if settings is None else settings).replace(window=window)
+    out = {}
+    for scale in scales:
+        demos = _scaled_demonstrations(scale, demonstrations)
+        db = database_from_demonstrations(demos)
+        search = HierarchicalSearch(db, settings)
+        windows, _, _ = execution_windows(demos, n_windows, window=window, seed=100 + scale)
+        for w in windows[:20]:
+            search.search(w)
+        ns = np.empty(n_windows)
+        kept = np.empty(n_windows)
+        clock = time.perf_counter_ns
+        for k, w in enumerate(windows):
+            t0 = clock()
+            result = search.search(w)
+            ns[k] = clock() - t0
+            kept[k] = result._counts.sum()
+        out[f"{scale}x"] = {
+            "recognition_us": _percentiles_us(ns),
+            "backend": search.backend,
+            "kept_nodes": float(np.median(kept)),
+            "last_level_nodes": len(db.level_nodes(-1)),
+        }
+    return out
+
+
+def _bruteforce_sequences(db, result, first_level, w):
+    """Number of sequences the brute-force search scores for a window: sum over levels of n_l^w."""
+    total = 0
+    for level in range(first_level, db.n_levels + 1):
+        if level == first_level:
+            n = int(db.level_offsets[level] - db.level_offsets[level - 1])
+        else:
+            n = int(db.node_child_count[result.kept_at_level(level - 1)].sum())
+        total += n**w
+    return total
+
+
+def speedup_vs_bruteforce(
+    scales=(1, 10), windows=(3, 5), n_windows=40, budget_s=60.0, quick=False, demonstrations=None
+):
+    """The paper's brute-force enumeration (NumPy) against the fast path, same database and windows.
+
+    Both searches keep exactly the same nodes (tests/test_recognition.py), so
+    they do the same work in two ways. For each window the fast path (default
+    backend) is timed as the median of 20 calls and the brute force once, in
+    the same run. The brute force costs about 10 ns per scored sequence and
+    scores ``sum_l n_l^w`` of them, which at 10x scale and ``w = 5`` reaches
+    minutes per window: windows are measured in order until ``budget_s`` is
+    spent, and windows predicted (from their exact sequence count and the
+    measured ns per sequence) to exceed the remaining budget are skipped, and
+    reported as estimates.
+
+    Parameters
+    ----------
+    scales : sequence of int
+    windows : sequence of int
+        Window lengths ``w``.
+    n_windows : int
+        Windows per configuration.
+    budget_s : float
+        Brute-force seconds per configuration.
+    quick : bool
+        Paper scale, 6 windows, 3 s budget.
+    demonstrations : DemonstrationSet, optional
+        Used at scale 1 instead of the synthetic set.
+
+    Returns
+    -------
+    dict
+        ``"{scale}x_w{w}"``: ``speedup`` (median over measured windows of brute
+        time / fast time), ``measured_windows``, ``bruteforce_ms`` and
+        ``fast_us`` (medians over measured windows), also ``numpy_maxmarginal_speedup``
+        (brute force / the NumPy max-marginal reference), ``sequences`` (median
+        sequences per window, all windows), ``ns_per_sequence``, and
+        ``estimated_speedup_all`` (every window, measured or modelled).
+    """
+    from .database import database_from_demonstrations
+    from .recognition import HierarchicalSearch, RecognitionSettings
+
+    if quick:
+        scales, n_windows, budget_s = (1,), 6, 3.0
+    out = {}
+    clock = time.perf_counter_ns
+    for scale in scales:
+        demos = _scaled_demonstrations(scale, demonstrations)
+        db = database_from_demonstrations(demos)
+        for w in windows:
+            settings = RecognitionSettings(window=w)
+            fast = HierarchicalSearch(db, settings)
+            reference = HierarchicalSearch(db, settings.replace(backend="numpy"))
+            brute = HierarchicalSearch(db, settings.replace(search="bruteforce"))
+            wins, _, _ = execution_windows(demos, n_windows, window=w, seed=200 + scale)
+            fast_ns, seqs = [], []
+            for win in wins:
+                fast.search(win)
+                times = []
+                for _ in range(20):
+                    t0 = clock()
+                    result = fast.search(win)
+                    times.append(clock() - t0)
+                fast_ns.append(np.median(times))
+                seqs.append(_bruteforce_sequences(db, result, fast.first_level, w))
+            spent, ns_per_seq = 0.0, 10.0
+            measured, brute_ns, ref_ns, measured_seq = [], [], [], []
+            for k, win in enumerate(wins):
+                predicted = seqs[k] * ns_per_seq * 1e-9
+                if measured and predicted > budget_s - spent:
+                    continue
+                t0 = clock()
+                brute.search(win)
+                dt = clock() - t0
+                t0 = clock()
+                reference.search(win)
+                ref_ns.append(clock() - t0)
+                spent += dt * 1e-9
+                measured.append(k)
+                brute_ns.append(dt)
+                measured_seq.append(seqs[k])
+                ns_per_seq = float(np.sum(brute_ns) / np.sum(measured_seq))
+                if spent > budget_s:
+                    break
+            fast_ns = np.array(fast_ns)
+            brute_ns = np.array(brute_ns, dtype=float)
+            ratio = brute_ns / fast_ns[measured]
+            modelled = np.array(seqs, dtype=float) * ns_per_seq / fast_ns
+            modelled[measured] = ratio
+            out[f"{scale}x_w{w}"] = {
+                "speedup": float(np.median(ratio)),
+                "numpy_maxmarginal_speedup": float(np.median(brute_ns / np.array(ref_ns, dtype=float))),
+                "measured_windows": len(measured),
+                "windows": len(wins),
+                "bruteforce_ms": float(np.median(brute_ns) / 1e6),
+                "fast_us": float(np.median(fast_ns[measured]) / 1e3),
+                "sequences": float(np.median(seqs)),
+                "ns_per_sequence": ns_per_seq,
+                "estimated_speedup_all": float(np.median(modelled)),
+                "backend": fast.backend,
+            }
+    return out
+
+
+def pruning_survival(
+    scales=(1, 10), n_windows=3000, allowances=(0.0, 0.25, 0.5, 1.0, 2.0), quick=False, demonstrations=None
+):
+    """How often the pruned hierarchical search keeps the right leaf.
+
+    The reference is the unpruned search: every last-level node considered
+    (``first_level`` = the last level), the exact best sequence over the leaves.
+    For each allowance: ``best_leaf_kept`` (the reference's newest node is among
+    the kept last-level nodes), ``same_sequence`` (the hierarchical leader
+    sequence equals the reference's), ``nearest_leaf_kept`` (the last-level node
+    whose mean is nearest the newest observation is kept), the search latency
+    and the nodes kept over all levels.
+
+    Returns
+    -------
+    dict
+        ``"{scale}x"`` -> ``"allowance={a}"`` -> rates and latency.
+    """
+    from .database import database_from_demonstrations
+    from .geometry import pose_distance
+    from .recognition import HierarchicalSearch, RecognitionSettings
+
+    if quick:
+        scales, n_windows, allowances = (1,), 200, (0.0, 1.0)
+    out = {}
+    clock = time.perf_counter_ns
+    for scale in scales:
+        demos = _scaled_demonstrations(scale, demonstrations)
+        db = database_from_demonstrations(demos)
+        windows, _, _ = execution_windows(demos, n_windows, seed=300 + scale)
+        flat = HierarchicalSearch(db, RecognitionSettings(first_level=db.n_levels, cutoff=0.0))
+        reference = np.array([flat.search(w).sequence for w in windows])
+        last = np.arange(db.level_offsets[-2], db.level_offsets[-1])
+        nearest = np.array(
+            [last[np.argmin(pose_distance(w[-1], db.node_mean[last], db.position_weight, db.orientation_weight))]
+             for w in windows]
+        )  # fmt: skip
+        rows = {}
+        for allowance in allowances:
+            search = HierarchicalSearch(db, RecognitionSettings(allowance=allowance))
+            kept_best = same = kept_near = 0
+            ns, kept = np.empty(n_windows), np.empty(n_windows)
+            for k, w in enumerate(windows):
+                t0 = clock()
+                result = search.search(w)
+                ns[k] = clock() - t0
+                kept[k] = result._counts.sum()
+                in_kept = np.isin([reference[k, -1], nearest[k]], result.kept)
+                kept_best += bool(in_kept[0])
+                kept_near += bool(in_kept[1])
+                same += bool(np.array_equal(result.sequence, reference[k]))
+            rows[f"allowance={allowance:g}"] = {
+                "best_leaf_kept": kept_best / n_windows,
+                "same_sequence": same / n_windows,
+                "nearest_leaf_kept": kept_near / n_windows,
+                "recognition_us": _percentiles_us(ns),
+                "kept_nodes": float(np.median(kept)),
+            }
+        out[f"{scale}x"] = rows
+    return out
+
+
+def hdb_benchmarks(quick=False, demonstrations=None):
+    """Every database and recognition benchmark of this module, as one dict for ``coarm bench``."""
+    return {
+        "database_build": database_build_benchmark(quick=quick, demonstrations=demonstrations),
+        "recognition": recognition_benchmark(quick=quick, demonstrations=demonstrations),
+        "speedup_vs_bruteforce": speedup_vs_bruteforce(quick=quick, demonstrations=demonstrations),
+        "pruning_survival": pruning_survival(quick=quick, demonstrations=demonstrations),
+    }

@@ -60,6 +60,10 @@ from .compiled import BACKENDS, jit, resolve_backend
 from .errors import InputError
 from .geometry import POSE_SIZE
 
+#: Relative slack of the cut-off: the max-marginals of the nodes on the best sequence
+#: equal the best score only up to rounding (sums in another order), and they must
+#: survive a zero cut-off.
+SLACK = 1e-12
 #: Largest number of sequence scores the brute-force search holds at once.
 BRUTEFORCE_CHUNK = 1 << 21
 
@@ -114,8 +118,8 @@ class SearchResult:
         For each kept node ``v``, the best score of any sequence ending in ``v``
         (the max-marginal at the newest window position).
 
-    Results of the compiled search are views of the search's buffers, valid
-    until its next call; :meth:`copy` keeps them.
+    With ``search(window, copy=False)`` the arrays are views of the search's
+    buffers, valid until its next call; :meth:`copy` keeps them.
     """
 
     __slots__ = ("score", "sequence", "kept", "kept_scores", "_levels", "_counts", "_offsets")
@@ -248,7 +252,7 @@ class HierarchicalSearch:
             raise InputError("a window holds a non-finite leader state: skip missing samples before searching")
         return window
 
-    def search(self, window):
+    def search(self, window, copy=True):
         """Find the leader sequence for a window of leader states.
 
         Parameters
@@ -256,6 +260,12 @@ class HierarchicalSearch:
         window : array-like, shape (w, 7 L)
             The ``w`` most recent leader states, oldest first, finite, unit
             quaternions (either sign).
+        copy : bool
+            Return arrays the result owns (a few small arrays per call). With
+            ``False`` the compiled search allocates nothing sized by the
+            database: the result's arrays are views of the search's buffers,
+            overwritten by the next call (the control-loop path, where the result
+            is consumed within the tick).
 
         Returns
         -------
@@ -271,12 +281,12 @@ class HierarchicalSearch:
             window, self._means, self._n_arms, self._wp, self._wq, self.settings.distance_weight, self._z0,
             self._out_ptr, self._out_idx, self._out_z, self._in_ptr, self._in_idx, self._in_z,
             self._offsets, self._first_child, self._child_count, self.margins, self.first_level,
-            self.settings.max_kept,
+            self.settings.max_kept, SLACK,
             self._cons, self._next, self._pos, self._E, self._F, self._B, self._back, self._M, self._order,
             self._seq, self._kept_all, self._kept_count, self._last_scores,
         )  # fmt: skip
         total = int(self._kept_count.sum())
-        return SearchResult(
+        result = SearchResult(
             best,
             self._seq,
             self._kept_all[total - n_kept : total],
@@ -284,6 +294,7 @@ class HierarchicalSearch:
             self._kept_all,
             self._kept_count,
         )
+        return result.copy() if copy else result
 
     def score_sequence(self, window, sequence):
         """Score ``R`` of a given node sequence for a window (NumPy, not for the control path).
@@ -332,7 +343,7 @@ class HierarchicalSearch:
                 marg, last, best, seq = _bruteforce_level(emit, edges, self._z0)
             else:
                 marg, last, best, seq = _maxmarginal_level(emit, edges, self._z0)
-            keep = np.flatnonzero(marg >= best - self.margins[level - 1])
+            keep = np.flatnonzero(marg >= best - self.margins[level - 1] - SLACK * (1.0 + abs(best)))
             if s.max_kept and len(keep) > s.max_kept:
                 # best max-marginal first, ties to the lower node id
                 rank = np.lexsort((nodes[keep], -marg[keep]))
@@ -476,7 +487,7 @@ def _bruteforce_level(emit, edges, z0):
 def _search_kernel(
     window, means, n_arms, wp, wq, kd, z0,
     out_ptr, out_idx, out_z, in_ptr, in_idx, in_z,
-    offsets, first_child, child_count, margins, first_level, max_kept,
+    offsets, first_child, child_count, margins, first_level, max_kept, slack,
     cons, nxt, pos, E, F, B, back, M, order,
     seq_out, kept_all, kept_count, last_scores,
 ):  # fmt: skip
@@ -575,7 +586,7 @@ def _search_kernel(
             if F[w - 1, j] > best:
                 best = F[w - 1, j]
                 jb = j
-        threshold = best - margins[level - 1]
+        threshold = best - margins[level - 1] - slack * (1.0 + abs(best))
         nk = 0
         for j in range(n):
             m = F[0, j] + B[0, j]
