@@ -24,6 +24,7 @@ from coarm.database import (
 from coarm.errors import InputError, ModelFileError, SettingsError
 from coarm.geometry import make_sign_continuous, pose_distance, pose_mean, quaternion_from_matrix
 from coarm.io import read_npz, write_npz
+from coarm.scenarios import peg_transfer
 from conftest import shared_data
 
 
@@ -422,9 +423,10 @@ def test_random_corruption_is_caught_or_harmless(data):
 # -- scale and real data --------------------------------------------------------------------------
 
 
-def test_paper_scale_tree_resolves_the_phase():
-    """Defaults on paper-scale synthetic demonstrations: leaves within ~1 % of a demonstration."""
-    demos = synthetic_demonstrations()
+@pytest.mark.parametrize("make", [synthetic_demonstrations, peg_transfer], ids=["synthetic", "peg-transfer"])
+def test_paper_scale_tree_resolves_the_phase(make):
+    """Defaults on paper-scale demonstrations: leaves within ~1 % of a demonstration."""
+    demos = make()
     database = database_from_demonstrations(demos)
     info = database.describe()
     assert 10_000 < info["samples"] < 12_500 and 8 <= info["levels"] <= 24

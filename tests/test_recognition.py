@@ -295,9 +295,19 @@ def test_benchmarks_run_quickly_and_report_sane_numbers():
     survival = result["pruning_survival"]["1x"]
     assert all(0.0 <= row[k] <= 1.0 for row in survival.values() for k in ("best_leaf_kept", "same_sequence"))
     assert survival["allowance=1"]["same_sequence"] >= survival["allowance=0"]["same_sequence"]
-    shape = bench.tree_shape(bench_database())
+    assert result["tree_shape"]["1x"]["samples"] == build["samples"]
+    assert result["tree_shape"]["1x"]["leaf_phase_span"]["median"] < 0.01
+    shape = bench.tree_shape(database_from_demonstrations(synthetic_demonstrations()))
     assert shape["leaf_phase_span"]["median"] < 0.01
 
 
-def bench_database():
-    return database_from_demonstrations(synthetic_demonstrations())
+def test_scaled_benchmark_sets():
+    from coarm import bench
+
+    two = bench.scaled_demonstrations(2)
+    one = bench.scaled_demonstrations(1)
+    assert len(two) == 2 * len(one) and len(set(two.labels)) == len(two)
+    assert abs(two.n_samples - 2 * one.n_samples) < 0.1 * one.n_samples
+    assert len(bench.scaled_demonstrations(2, "synthetic")) == 8
+    with pytest.raises(ValueError):
+        bench.scaled_demonstrations(1, "nothing")

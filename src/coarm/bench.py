@@ -1,6 +1,7 @@
 """Benchmarks behind ``coarm bench``: self-contained functions returning plain dicts.
 
-Each benchmark builds what it needs (synthetic demonstrations unless given a
+Each benchmark builds what it needs (the built-in peg transfer at paper scale
+and ten times that, see :func:`scaled_demonstrations`, unless given a
 :class:`~coarm.demonstrations.DemonstrationSet`), measures with
 :func:`time.perf_counter_ns` and reports medians and 99th percentiles: the
 machine is shared and noisy, so single timings mean little and speed
@@ -17,10 +18,13 @@ Hierarchical database and recognition:
   the matrix G) against the fast path, same database and windows.
 * :func:`pruning_survival` -- how often the pruned search keeps the leaf the
   unpruned search would pick.
+* :func:`tree_shape` -- levels, nodes and the phase resolution of the leaves.
+* :func:`hdb_benchmarks` -- all of the above as one dict.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import tracemalloc
 
@@ -221,11 +225,43 @@ def execution_windows(
 # -- hierarchical database and recognition benchmarks ---------------------------------------------
 
 
-def _scaled_demonstrations(scale, demonstrations=None):
-    """The given set at scale 1, else synthetic demonstrations, ``4 * scale`` of them."""
-    if demonstrations is not None and scale == 1:
-        return demonstrations
-    return synthetic_demonstrations(n_demos=PAPER_DEMOS * scale, seed=scale)
+def scaled_demonstrations(scale=1, source="peg-transfer"):
+    """Benchmark demonstrations at paper scale (``scale = 1``, about 11 000 leader samples) or a multiple.
+
+    Parameters
+    ----------
+    scale : int
+        Multiple of the paper's sample count.
+    source : {"peg-transfer", "synthetic"}
+        ``"peg-transfer"``: the built-in peg transfer
+        (:func:`coarm.scenarios.peg_transfer`); scale ``k`` joins its seeds
+        ``0 .. k-1``, as if every ring had been demonstrated ``k`` times.
+        ``"synthetic"``: :func:`synthetic_demonstrations` with ``4 k`` rings at
+        ``4 k`` places.
+
+    Returns
+    -------
+    DemonstrationSet
+    """
+    if source == "synthetic":
+        return synthetic_demonstrations(n_demos=PAPER_DEMOS * scale, seed=scale)
+    if source != "peg-transfer":
+        raise ValueError(f"unknown benchmark source {source!r}: peg-transfer or synthetic")
+    from .scenarios import peg_transfer
+
+    if scale == 1:
+        return peg_transfer(seed=0)
+    sets = [peg_transfer(seed=k) for k in range(scale)]
+    demos = [dataclasses.replace(d, label=f"{d.label}-seed{k}") for k, ds in enumerate(sets) for d in ds]
+    return DemonstrationSet(demos, sets[0].task)
+
+
+def _configurations(scales, demonstrations):
+    """``(key, demonstration set)`` per scale; a given set is scale 1 only."""
+    if isinstance(demonstrations, DemonstrationSet):
+        return [("1x", demonstrations)]
+    source = "peg-transfer" if demonstrations is None else demonstrations
+    return [(f"{scale}x", scaled_demonstrations(scale, source)) for scale in scales]
 
 
 def _percentiles_us(ns):
@@ -277,14 +313,15 @@ def database_build_benchmark(scales=(1, 10), repeats=5, quick=False, demonstrati
     Parameters
     ----------
     scales : sequence of int
-        1 = paper scale (four synthetic demonstrations, about 11 000 samples, or
-        ``demonstrations``), 10 = ten times the samples (40 demonstrations).
+        1 = paper scale (about 11 000 samples), 10 = ten times the samples
+        (see :func:`scaled_demonstrations`).
     repeats : int
         Builds timed per scale; the median is reported.
     quick : bool
         Paper scale only, two builds.
-    demonstrations : DemonstrationSet, optional
-        Used at scale 1 instead of the synthetic set.
+    demonstrations : DemonstrationSet or str, optional
+        A set to measure (then scale 1 only), or the source of
+        :func:`scaled_demonstrations` (default ``"peg-transfer"``).
     settings : DatabaseSettings, optional
 
     Returns
@@ -299,8 +336,7 @@ def database_build_benchmark(scales=(1, 10), repeats=5, quick=False, demonstrati
     if quick:
         scales, repeats = (1,), 2
     out = {}
-    for scale in scales:
-        demos = _scaled_demonstrations(scale, demonstrations)
+    for key, demos in _configurations(scales, demonstrations):
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
@@ -310,7 +346,7 @@ def database_build_benchmark(scales=(1, 10), repeats=5, quick=False, demonstrati
         database_from_demonstrations(demos, settings)
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
-        out[f"{scale}x"] = {
+        out[key] = {
             "samples": db.n_samples,
             "build_s": {"median": float(np.median(times)), "min": float(np.min(times))},
             "peak_mib": peak / 2**20,
@@ -334,8 +370,9 @@ def recognition_benchmark(scales=(1, 10), window=3, n_windows=5000, quick=False,
     n_windows : int
     quick : bool
         Paper scale only, 300 windows.
-    demonstrations : DemonstrationSet, optional
-        Used at scale 1 instead of the synthetic set.
+    demonstrations : DemonstrationSet or str, optional
+        A set to measure (then scale 1 only), or the source of
+        :func:`scaled_demonstrations` (default ``"peg-transfer"``).
     settings : RecognitionSettings, optional
         ``window`` overrides its window.
 
@@ -353,11 +390,10 @@ def recognition_benchmark(scales=(1, 10), window=3, n_windows=5000, quick=False,
         scales, n_windows = (1,), 300
     settings = (RecognitionSettings() if settings is None else settings).replace(window=window)
     out = {}
-    for scale in scales:
-        demos = _scaled_demonstrations(scale, demonstrations)
+    for key, demos in _configurations(scales, demonstrations):
         db = database_from_demonstrations(demos)
         search = HierarchicalSearch(db, settings)
-        windows, _, _ = execution_windows(demos, n_windows, window=window, seed=100 + scale)
+        windows, _, _ = execution_windows(demos, n_windows, window=window, seed=100)
         for w in windows[:20]:
             search.search(w)
         ns = np.empty(n_windows)
@@ -368,7 +404,7 @@ def recognition_benchmark(scales=(1, 10), window=3, n_windows=5000, quick=False,
             result = search.search(w)
             ns[k] = clock() - t0
             kept[k] = result._counts.sum()
-        out[f"{scale}x"] = {
+        out[key] = {
             "recognition_us": _percentiles_us(ns),
             "backend": search.backend,
             "kept_nodes": float(np.median(kept)),
@@ -390,7 +426,7 @@ def _bruteforce_sequences(db, result, first_level, w):
 
 
 def speedup_vs_bruteforce(
-    scales=(1, 10), windows=(3, 5), n_windows=40, budget_s=60.0, quick=False, demonstrations=None
+    scales=(1, 10), windows=(3, 5), n_windows=40, budget_s=30.0, quick=False, demonstrations=None
 ):
     """The paper's brute-force enumeration (NumPy) against the fast path, same database and windows.
 
@@ -415,8 +451,9 @@ def speedup_vs_bruteforce(
         Brute-force seconds per configuration.
     quick : bool
         Paper scale, 6 windows, 3 s budget.
-    demonstrations : DemonstrationSet, optional
-        Used at scale 1 instead of the synthetic set.
+    demonstrations : DemonstrationSet or str, optional
+        A set to measure (then scale 1 only), or the source of
+        :func:`scaled_demonstrations` (default ``"peg-transfer"``).
 
     Returns
     -------
@@ -435,15 +472,14 @@ def speedup_vs_bruteforce(
         scales, n_windows, budget_s = (1,), 6, 3.0
     out = {}
     clock = time.perf_counter_ns
-    for scale in scales:
-        demos = _scaled_demonstrations(scale, demonstrations)
+    for key, demos in _configurations(scales, demonstrations):
         db = database_from_demonstrations(demos)
         for w in windows:
             settings = RecognitionSettings(window=w)
             fast = HierarchicalSearch(db, settings)
             reference = HierarchicalSearch(db, settings.replace(backend="numpy"))
             brute = HierarchicalSearch(db, settings.replace(search="bruteforce"))
-            wins, _, _ = execution_windows(demos, n_windows, window=w, seed=200 + scale)
+            wins, _, _ = execution_windows(demos, n_windows, window=w, seed=200)
             fast_ns, seqs = [], []
             for win in wins:
                 fast.search(win)
@@ -478,7 +514,7 @@ def speedup_vs_bruteforce(
             ratio = brute_ns / fast_ns[measured]
             modelled = np.array(seqs, dtype=float) * ns_per_seq / fast_ns
             modelled[measured] = ratio
-            out[f"{scale}x_w{w}"] = {
+            out[f"{key}_w{w}"] = {
                 "speedup": float(np.median(ratio)),
                 "numpy_maxmarginal_speedup": float(np.median(brute_ns / np.array(ref_ns, dtype=float))),
                 "measured_windows": len(measured),
@@ -519,10 +555,9 @@ def pruning_survival(
         scales, n_windows, allowances = (1,), 200, (0.0, 1.0)
     out = {}
     clock = time.perf_counter_ns
-    for scale in scales:
-        demos = _scaled_demonstrations(scale, demonstrations)
+    for key, demos in _configurations(scales, demonstrations):
         db = database_from_demonstrations(demos)
-        windows, _, _ = execution_windows(demos, n_windows, seed=300 + scale)
+        windows, _, _ = execution_windows(demos, n_windows, seed=300)
         flat = HierarchicalSearch(db, RecognitionSettings(first_level=db.n_levels, cutoff=0.0))
         reference = np.array([flat.search(w).sequence for w in windows])
         last = np.arange(db.level_offsets[-2], db.level_offsets[-1])
@@ -551,13 +586,29 @@ def pruning_survival(
                 "recognition_us": _percentiles_us(ns),
                 "kept_nodes": float(np.median(kept)),
             }
-        out[f"{scale}x"] = rows
+        out[key] = rows
     return out
 
 
 def hdb_benchmarks(quick=False, demonstrations=None):
-    """Every database and recognition benchmark of this module, as one dict for ``coarm bench``."""
+    """Every database and recognition benchmark of this module, as one dict for ``coarm bench``.
+
+    Parameters
+    ----------
+    quick : bool
+        A few seconds in all (paper scale only, few windows).
+    demonstrations : DemonstrationSet or str, optional
+        See :func:`database_build_benchmark`.
+    """
+    from .database import database_from_demonstrations
+
+    shapes = {}
+    for key, demos in _configurations((1,) if quick else (1, 10), demonstrations):
+        shape = tree_shape(database_from_demonstrations(demos))
+        shape.pop("per_level")
+        shapes[key] = shape
     return {
+        "tree_shape": shapes,
         "database_build": database_build_benchmark(quick=quick, demonstrations=demonstrations),
         "recognition": recognition_benchmark(quick=quick, demonstrations=demonstrations),
         "speedup_vs_bruteforce": speedup_vs_bruteforce(quick=quick, demonstrations=demonstrations),
