@@ -206,7 +206,7 @@ def test_scores_of_unseen_transitions():
 def test_cap_on_kept_nodes(backend):
     db, states = small_database(6, 90, 2, 1, 5e-4)
     capped = HierarchicalSearch(db, RecognitionSettings(backend=backend, max_kept=3, cutoff=50.0))
-    free = HierarchicalSearch(db, RecognitionSettings(backend=backend, cutoff=50.0))
+    free = HierarchicalSearch(db, RecognitionSettings(backend=backend, cutoff=50.0, max_kept=0))
     window = make_window(states, np.random.default_rng(2), 3, False)
     rc, rf = capped.search(window), free.search(window)
     assert all(len(rc.kept_at_level(lv)) <= 3 for lv in range(1, db.n_levels + 1))

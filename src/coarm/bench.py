@@ -433,12 +433,14 @@ def speedup_vs_bruteforce(
     Both searches keep exactly the same nodes (tests/test_recognition.py), so
     they do the same work in two ways. For each window the fast path (default
     backend) is timed as the median of 20 calls and the brute force once, in
-    the same run. The brute force costs about 10 ns per scored sequence and
-    scores ``sum_l n_l^w`` of them, which at 10x scale and ``w = 5`` reaches
-    minutes per window: windows are measured in order until ``budget_s`` is
-    spent, and windows predicted (from their exact sequence count and the
-    measured ns per sequence) to exceed the remaining budget are skipped, and
-    reported as estimates.
+    the same run. The brute force costs a few ns per scored sequence and
+    scores ``sum_l n_l^w`` of them (known exactly from the fast search, which
+    considers the same nodes), which at 10x scale and ``w = 5`` can reach
+    minutes per window: windows are measured cheapest first until the next
+    one is predicted (from its sequence count and the measured ns per
+    sequence) to overrun ``budget_s``. The measured median is therefore a
+    lower bound when not every window was measured; ``estimated_speedup_all``
+    models the rest.
 
     Parameters
     ----------
@@ -492,10 +494,13 @@ def speedup_vs_bruteforce(
                 seqs.append(_bruteforce_sequences(db, result, fast.first_level, w))
             spent, ns_per_seq = 0.0, 10.0
             measured, brute_ns, ref_ns, measured_seq = [], [], [], []
-            for k, win in enumerate(wins):
+            # cheapest windows first, so the budget measures as many as it can; the
+            # measured median is then biased low (cheap windows gain least)
+            for k in np.argsort(seqs, kind="stable"):
+                win = wins[k]
                 predicted = seqs[k] * ns_per_seq * 1e-9
                 if measured and predicted > budget_s - spent:
-                    continue
+                    break
                 t0 = clock()
                 brute.search(win)
                 dt = clock() - t0
@@ -503,7 +508,7 @@ def speedup_vs_bruteforce(
                 reference.search(win)
                 ref_ns.append(clock() - t0)
                 spent += dt * 1e-9
-                measured.append(k)
+                measured.append(int(k))
                 brute_ns.append(dt)
                 measured_seq.append(seqs[k])
                 ns_per_seq = float(np.sum(brute_ns) / np.sum(measured_seq))

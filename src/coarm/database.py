@@ -61,11 +61,16 @@ class DatabaseSettings(SettingsBase):
     The defaults are physical. The pose distance weighs 1 rad of tool rotation
     like 3 cm of translation (:data:`coarm.geometry.DEFAULT_ORIENTATION_WEIGHT`).
     A node stops splitting once its samples lie on average within 1.5 mm of its
-    mean: finer than the 0.5 mm / 0.5 deg sensor noise coarm is designed for is
-    pointless, and at the 1-5 cm/s of surgical tool motion a 1.5 mm node spans a
-    few tenths of a second, about 1 % of a 20-60 s demonstration. Dwells (the
-    leader at rest) collapse into one node whatever the threshold; that is what
-    the follower's dwell handling is for (DESIGN §4.5).
+    mean. That is just above the spread of a *static* pose under the sensor
+    noise coarm is designed for (0.5 mm and 0.5 deg per axis: mean distance
+    about 0.8 mm + 0.03 m/rad * 0.8 deg = 1.2 mm), so a dwell stays one leaf
+    instead of being split into noise; at the 1-5 cm/s of surgical tool motion a
+    1.5 mm node spans a few tenths of a second or less, about 1 % of a 20-60 s
+    demonstration (measured: a median leaf run of 0.2 % of a demonstration on
+    the built-in peg transfer, 0.1 % on JIGSAWS knot tying). Dwells collapse
+    into one node whatever the threshold; the follower's dwell handling deals
+    with that (DESIGN §4.5). ``min_node_size`` 4 keeps leaves from being single
+    noisy samples.
     """
 
     position_weight: float = setting(

@@ -79,6 +79,11 @@ class RecognitionSettings(SettingsBase):
     sequences up to ``e^-5`` (under 1 %) as likely as the best, i.e. 5 mm of
     extra pose error over the window. ``transition_floor`` 1e-3 makes a jump the
     demonstrations never made cost ``log(1000) ~ 7`` units, ~7 mm of error.
+    ``allowance`` 1 is the smallest that found the unpruned best sequence on
+    all windows measured (``coarm.bench.pruning_survival``). ``max_kept`` 32
+    bounds the work per level (at most 64 considered nodes) so that latency has
+    a ceiling on dense databases (many overlapping demonstrations); at paper
+    scale it rarely binds.
     """
 
     window: int = setting(3, "leader samples in the sliding window (w)", unit="samples", low=1, high=64)
@@ -94,7 +99,7 @@ class RecognitionSettings(SettingsBase):
     )
     cutoff: float = setting(5.0, "keep nodes on sequences within this of the best score", unit="score", low=0.0)
     allowance: float = setting(1.0, "extra cut-off above the last level, in node radii per window sample", low=0.0)
-    max_kept: int = setting(0, "most nodes kept per level, best first (0: no cap)", unit="nodes", low=0)
+    max_kept: int = setting(32, "most nodes kept per level, best first (0: no cap)", unit="nodes", low=0)
     search: str = setting(
         "hierarchical",
         "max-marginal passes, or the paper's enumeration of all sequences",
