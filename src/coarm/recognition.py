@@ -167,6 +167,9 @@ class SearchResult:
 class HierarchicalSearch:
     """The hierarchical search over one database, with its buffers and compiled kernel.
 
+    Not re-entrant: one search object owns one set of work buffers, so give
+    each thread (each online recognizer) its own.
+
     Parameters
     ----------
     database : HierarchicalDatabase
