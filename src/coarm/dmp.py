@@ -1381,6 +1381,30 @@ class DMPIntegrator:
         """ndarray, shape (S,): commanded rates of the scalar channels, units per second (read-only buffer)."""
         return self._scalar_rates
 
+    def path_speed(self):
+        """Fastest linear and angular speed over the arms if replayed at rate 1 (``nu = 1``).
+
+        ``|z| / tau_j`` and ``|eta| / tau_j`` per arm: the commanded speeds are these
+        times the rate, which is how a controller caps the rate to keep within
+        velocity limits without leaving the path.
+
+        Returns
+        -------
+        linear : float
+            m/s.
+        angular : float
+            rad/s.
+        """
+        st, d, a = self._state, self._d, self._a
+        tau = self._meta[self._demo, 0]
+        lin = ang = 0.0
+        for i in range(a):
+            z = st[d + 3 * i : d + 3 * i + 3]
+            e = st[2 * d + 4 * a + 3 * i : 2 * d + 4 * a + 3 * i + 3]
+            lin = max(lin, float(np.dot(z, z)))
+            ang = max(ang, float(np.dot(e, e)))
+        return math.sqrt(lin) / tau, math.sqrt(ang) / tau
+
     def get_state(self):
         """A copy of the full internal state (for tests and diagnostics): ``(demo, state vector)``."""
         return self._demo, self._state.copy()

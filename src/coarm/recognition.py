@@ -50,6 +50,7 @@ level, whose nodes are the answer, uses the plain ``cutoff``.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,8 +81,8 @@ class RecognitionSettings(SettingsBase):
     extra pose error over the window. ``transition_floor`` 1e-3 makes a jump the
     demonstrations never made cost ``log(1000) ~ 7`` units, ~7 mm of error.
     ``allowance`` 1 is the smallest that found the unpruned best sequence on
-    all windows measured (``coarm.bench.pruning_survival``). ``max_kept`` 32
-    bounds the work per level (at most 64 considered nodes) so that latency has
+    all windows measured (``coarm.bench.pruning_survival``). ``max_kept`` 16
+    bounds the work per level (at most 32 considered nodes) so that latency has
     a ceiling on dense databases (many overlapping demonstrations); at paper
     scale it rarely binds.
     """
@@ -99,13 +100,48 @@ class RecognitionSettings(SettingsBase):
     )
     cutoff: float = setting(5.0, "keep nodes on sequences within this of the best score", unit="score", low=0.0)
     allowance: float = setting(1.0, "extra cut-off above the last level, in node radii per window sample", low=0.0)
-    max_kept: int = setting(32, "most nodes kept per level, best first (0: no cap)", unit="nodes", low=0)
+    max_kept: int = setting(16, "most nodes kept per level, best first (0: no cap)", unit="nodes", low=0)
     search: str = setting(
         "hierarchical",
         "max-marginal passes, or the paper's enumeration of all sequences",
         choices=("hierarchical", "bruteforce"),
     )
     backend: str = setting("auto", "kernel of the hierarchical search", choices=BACKENDS)
+    # -- memory across windows (the online Recognizer) --
+    forward_spread: float = setting(
+        0.2, "a track may run this far ahead of its predicted time at little cost", unit="demo s", low=0.0,
+        low_open=True,
+    )  # fmt: skip
+    backward_spread: float = setting(
+        0.05, "... and this far behind it: the phase moves forward", unit="demo s", low=0.0, low_open=True
+    )
+    switch_cost: float = setting(
+        20.0, "evidence needed to change demonstration, or to jump within one", unit="score", low=0.0
+    )
+    match_tolerance: float = setting(
+        0.001, "sample distances this close to a demonstration's best match count as equal", unit="m", low=0.0
+    )
+    tempo_speed: float = setting(
+        0.02, "the operator's rate is measured where the demonstrated leader moves at least this fast",
+        unit="m/s", low=0.0, low_open=True,
+    )  # fmt: skip
+    tempo_window: float = setting(
+        0.5, "the operator's rate is fitted to this much of the latest informative motion", unit="s", low=0.0,
+        low_open=True,
+    )  # fmt: skip
+    tempo_uncertainty: float = setting(
+        0.3, "how wrong the operator's rate may be where the pose cannot time it (dwells)", unit="demo s/s",
+        low=0.0,
+    )  # fmt: skip
+    initial_rate: float = setting(0.0, "operator rate assumed before any motion", unit="demo s/s", low=0.0)
+    max_rate: float = setting(4.0, "fastest operator rate believed", unit="demo s/s", low=0.0, low_open=True)
+    unknown_distance: float = setting(
+        0.02, "leader farther than this from every demonstrated leader pose is unknown", unit="m", low=0.0,
+        low_open=True,
+    )  # fmt: skip
+    max_gap: float = setting(
+        0.25, "longest gap between valid leader samples bridged by interpolation", unit="s", low=0.0, low_open=True
+    )
 
 
 class SearchResult:
@@ -657,3 +693,807 @@ def _search_kernel(
 
 
 _KERNEL = jit(_search_kernel)
+
+
+# ------------------------------------------------------------------------------------------------
+# Online recognition: the resampled window, and memory across windows
+# ------------------------------------------------------------------------------------------------
+
+
+class ObservationWindow:
+    """The sliding window of the last ``w`` leader observations, resampled to the database's period.
+
+    Observations arrive at the control rate with jitter and drop-outs; the
+    database was sampled every ``period`` seconds. The window keeps leader
+    states at grid times ``t_0, t_0 + period, ...`` (positions interpolated
+    linearly, sign-aligned quaternions interpolated linearly and normalized,
+    between the two valid observations around each grid time), so a window of
+    ``w`` samples spans the same time as ``w`` consecutive demonstration samples
+    whatever the control rate. A pause fills the window with the same pose; a
+    non-finite observation is skipped (the next valid one is interpolated against
+    the last valid one); after a gap longer than ``max_gap`` the window restarts
+    at the new observation instead of inventing a straight-line motion across
+    the gap.
+
+    Parameters
+    ----------
+    window : int
+        ``w``, samples kept.
+    period : float
+        Database sample period, seconds.
+    state_size : int
+        ``7 * n_leaders``.
+    max_gap : float
+        Longest gap between valid observations bridged by interpolation, seconds.
+    """
+
+    def __init__(self, window, period, state_size, max_gap=0.25):
+        self.size = int(window)
+        self.period = float(period)
+        self.state_size = int(state_size)
+        self.max_gap = float(max_gap)
+        self._arms = self.state_size // POSE_SIZE
+        self._ring = np.zeros((self.size, self.state_size))
+        self._out = np.zeros((self.size, self.state_size))
+        self._last = np.zeros(self.state_size)
+        self._new = np.zeros(self.state_size)
+        self._quat = [slice(POSE_SIZE * a + 3, POSE_SIZE * a + 7) for a in range(self._arms)]
+        self.reset()
+
+    def reset(self):
+        """Forget every observation."""
+        self.count = 0  # grid samples since the last (re)start, saturating at the window size
+        self._head = 0
+        self.last_time = -math.inf  # time of the last valid observation
+        self.grid_time = -math.inf  # time of the newest grid sample
+        self.restarts = 0
+
+    @property
+    def ready(self):
+        """True once the window holds ``w`` grid samples."""
+        return self.count >= self.size
+
+    @property
+    def newest(self):
+        """ndarray, shape (7 L,): the newest grid sample (a view)."""
+        return self._ring[self._head - 1]
+
+    def _advance(self):
+        self._head = (self._head + 1) % self.size
+        if self.count < self.size:
+            self.count += 1
+
+    def push(self, t, state):
+        """Add one observation.
+
+        Parameters
+        ----------
+        t : float
+            Time stamp, seconds.
+        state : ndarray, shape (7 L,)
+            Leader state; any non-finite entry makes it a missing sample.
+
+        Returns
+        -------
+        int
+            Number of new grid samples: 0 for a missing, repeated or backward
+            observation or one that falls before the next grid time.
+        """
+        if not t > self.last_time:
+            return 0
+        for v in state:  # a plain loop: no temporary array on the control path
+            if not math.isfinite(v):
+                return 0
+        last, new = self._last, self._new
+        new[:] = state
+        if self.last_time == -math.inf or t - self.last_time > self.max_gap:
+            # first observation, or back after a long drop-out: start afresh here
+            if self.last_time != -math.inf:
+                self.restarts += 1
+            self.count = 0
+            self._ring[self._head] = new
+            self._advance()
+            last[:] = new
+            self.last_time = self.grid_time = t
+            return 1
+        for q in self._quat:  # q and -q are one rotation: interpolate on the near side
+            if float(np.dot(new[q], last[q])) < 0.0:
+                new[q] *= -1.0
+        due = int(math.floor((t - self.grid_time) / self.period))
+        if due > self.size:  # only the newest w grid samples can matter
+            self.grid_time += (due - self.size) * self.period
+            due = self.size
+        span = t - self.last_time
+        for _ in range(due):
+            self.grid_time += self.period
+            f = (self.grid_time - self.last_time) / span
+            slot = self._ring[self._head]
+            np.subtract(new, last, out=slot)
+            slot *= f
+            slot += last
+            for q in self._quat:
+                slot[q] /= math.sqrt(float(np.dot(slot[q], slot[q])))
+            self._advance()
+        last[:] = new
+        self.last_time = t
+        return due
+
+    def window(self):
+        """The window, oldest sample first.
+
+        Returns
+        -------
+        ndarray, shape (w, 7 L)
+            An internal buffer, overwritten by the next call.
+        """
+        h = self._head
+        n = self.size
+        self._out[: n - h] = self._ring[h:]
+        self._out[n - h :] = self._ring[:h]
+        return self._out
+
+
+#: Inside the match tolerance, sample distances still count this much (so a moving leader
+#: is timed by its data, to a fraction of the tolerance, while noise in a dwell is not).
+_IN_TOLERANCE_WEIGHT = 0.02
+#: Demonstration seconds either side of a track's prediction over which the leader's pose is
+#: read as a measurement of the time for the tempo filter.
+_TIMING_HORIZON = 0.5
+
+
+def leader_runs(database, tolerance):
+    """Compress the last level's samples into *runs*: time-consecutive samples of one
+    demonstration in one node whose states stay within ``tolerance`` of the run's first.
+
+    A dwell becomes one run spanning an interval of time, so the tracks visit it
+    once instead of once per sample (a third of the built-in task is leader rest).
+
+    Parameters
+    ----------
+    database : HierarchicalDatabase
+    tolerance : float
+        Metres-equivalent.
+
+    Returns
+    -------
+    dict of ndarray
+        ``first`` (R,) sorted sample index of each run's first sample (its state
+        stands for the run, ``state`` (R, 7 L)), ``demo`` (R,), ``lo``, ``hi`` (R,)
+        elapsed times of its first and last sample, ``speed`` (R,) the
+        demonstrated leader's speed at its first sample (pose distance per
+        second), and ``node_start``, ``node_stop`` (N,): the runs of each
+        last-level node (empty ranges for the other nodes).
+    """
+    db = database
+    lo_node, hi_node = int(db.level_offsets[-2]), int(db.level_offsets[-1])
+    m = db.n_samples
+    state = db.sample_state
+    # a run may continue from sample s to s + 1 only within a node, a demo and consecutive time
+    node_of = np.repeat(np.arange(lo_node, hi_node), db.node_stop[lo_node:hi_node] - db.node_start[lo_node:hi_node])
+    joinable = np.zeros(m, bool)
+    joinable[1:] = (
+        (node_of[1:] == node_of[:-1])
+        & (db.sample_demo[1:] == db.sample_demo[:-1])
+        & (db.sample_original[1:] == db.sample_original[:-1] + 1)
+    )
+    starts = _run_starts(state, joinable, db.n_arms, db.position_weight, db.orientation_weight, tolerance)
+    first = np.flatnonzero(starts)
+    # the demonstrated leader's speed at each sample (pose distance per second, central differences)
+    original = np.empty((m, state.shape[1]))
+    original[db.sample_original] = state
+    elapsed = np.empty(m)
+    elapsed[db.sample_original] = db.sample_elapsed
+    demo = np.empty(m, np.int64)
+    demo[db.sample_original] = db.sample_demo
+    step = np.zeros(m + 1)
+    same = demo[1:] == demo[:-1]
+    gap = np.where(same, np.diff(elapsed), 1.0)
+    step[1:-1] = np.where(same, _distances_pairwise(original[1:], original[:-1], db) / gap, 0.0)
+    # a sample's speed: the mean of the steps on either side within its demonstration
+    ends = np.concatenate([[True], ~same, [True]])
+    both = (~ends[:-1]).astype(float) + (~ends[1:]).astype(float)
+    speed_original = (step[:-1] + step[1:]) / np.maximum(both, 1.0)
+    last = np.concatenate([first[1:], [m]]) - 1
+    run_node = node_of[first]
+    node_start = np.zeros(db.n_nodes, np.int64)
+    node_stop = np.zeros(db.n_nodes, np.int64)
+    ids = np.arange(lo_node, hi_node)
+    node_start[ids] = np.searchsorted(run_node, ids, side="left")
+    node_stop[ids] = np.searchsorted(run_node, ids, side="right")
+    return {
+        "first": first.astype(np.int64),
+        "demo": np.ascontiguousarray(db.sample_demo[first], dtype=np.int64),
+        "lo": np.ascontiguousarray(db.sample_elapsed[first], dtype=np.float64),
+        "hi": np.ascontiguousarray(db.sample_elapsed[last], dtype=np.float64),
+        "state": np.ascontiguousarray(state[first], dtype=np.float64),
+        "speed": np.ascontiguousarray(speed_original[db.sample_original[first]], dtype=np.float64),
+        "node_start": node_start,
+        "node_stop": node_stop,
+    }
+
+
+def _distances_pairwise(a, b, database):
+    """Pose distance between corresponding rows of ``a`` and ``b`` (n, 7 L)."""
+    n_arms = database.n_arms
+    x = a.reshape(len(a), n_arms, POSE_SIZE)
+    y = b.reshape(len(b), n_arms, POSE_SIZE)
+    dp = np.linalg.norm(x[..., :3] - y[..., :3], axis=-1)
+    dot = np.minimum(np.abs(np.sum(x[..., 3:] * y[..., 3:], axis=-1)), 1.0)
+    return np.sum(database.position_weight * dp + database.orientation_weight * 2.0 * np.arccos(dot), axis=-1)
+
+
+def _run_starts_py(state, joinable, n_arms, wp, wq, tolerance):
+    """Mark run starts: a sample starts a run unless joinable and within tolerance of the run's start."""
+    m = state.shape[0]
+    starts = np.ones(m, np.bool_)
+    r = 0
+    for s in range(1, m):
+        if joinable[s]:
+            d = 0.0
+            for a in range(n_arms):
+                o = 7 * a
+                dx = state[s, o] - state[r, o]
+                dy = state[s, o + 1] - state[r, o + 1]
+                dz = state[s, o + 2] - state[r, o + 2]
+                dot = abs(
+                    state[s, o + 3] * state[r, o + 3] + state[s, o + 4] * state[r, o + 4]
+                    + state[s, o + 5] * state[r, o + 5] + state[s, o + 6] * state[r, o + 6]
+                )  # fmt: skip
+                d += wp * math.sqrt(dx * dx + dy * dy + dz * dz) + wq * 2.0 * math.acos(min(dot, 1.0))
+            if d <= tolerance:
+                starts[s] = False
+                continue
+        r = s
+    return starts
+
+
+_run_starts = jit(_run_starts_py) or _run_starts_py
+
+
+def _track_reference(
+    kept, kept_scores, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed,
+    y, n_arms, wp, wq, kd, t_track, t_blind, v_track, rate, dt, period, sigma_f, sigma_b, growth, jump, tolerance,
+    horizon, min_speed, current, out_t, out_blind, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
+):  # fmt: skip
+    """One update of the per-demonstration tracks (NumPy reference of :func:`_track_kernel`)."""
+    if len(kept):
+        lengths = run_stop[kept] - run_start[kept]
+        idx = np.repeat(run_start[kept] - np.cumsum(lengths) + lengths, lengths) + np.arange(int(lengths.sum()))
+        node_score = np.repeat(kept_scores, lengths)
+    else:
+        idx = np.zeros(0, np.int64)
+        node_score = np.zeros(0)
+    demo = run_demo[idx]
+    lo, hi = run_lo[idx], run_hi[idx]
+    ds = _distances(run_state[idx], y, n_arms, wp, wq)
+    out_near[:] = np.inf
+    np.minimum.at(out_near, demo, ds)
+    e = ds - out_near[demo]
+    pred = (t_track + rate * dt)[demo]
+
+    # the pose's own timing: the best match near the prediction, where the demonstrated leader moves
+    near_h = (hi >= pred - horizon) & (lo <= pred + horizon)
+    out_time[:] = 0.0
+    out_var[:] = np.inf
+    if near_h.any():
+        cand = np.flatnonzero(near_h)
+        order_h = cand[np.lexsort((idx[cand], ds[cand], demo[cand]))]  # per demo: nearest, then earliest run
+        head = np.ones(len(order_h), bool)
+        head[1:] = demo[order_h[1:]] != demo[order_h[:-1]]
+        for k in order_h[head]:
+            r = idx[k]
+            if run_speed[r] >= min_speed and run_hi[r] - run_lo[r] <= 2.0 * period:
+                spread = tolerance / run_speed[r]
+                out_time[demo[k]] = 0.5 * (run_lo[r] + run_hi[r])
+                out_var[demo[k]] = spread * spread + (run_hi[r] - run_lo[r] + period) ** 2 / 12.0
+
+    # the tracks: continue near the prediction, or re-enter from the best track
+    reenter = float(np.max(v_track)) + jump
+    at = np.clip(pred, lo, hi)
+    off = at - pred
+    grown = growth * t_blind[demo]
+    cont = v_track[demo] - 0.5 * off**2 / (np.where(off >= 0.0, sigma_f, sigma_b) ** 2 + grown**2)
+    base = np.maximum(cont, reenter)
+    # within `tolerance` of the demo's best match distances count little: in a dwell, or below the
+    # noise, the motion model places the phase, not the noise
+    penalty = np.maximum(e - tolerance, 0.0) + _IN_TOLERANCE_WEIGHT * np.minimum(e, tolerance)
+    select = base + node_score - kd * penalty
+    order = np.lexsort((idx, -select, demo))  # per demo: best first, ties to the earlier run
+    first = np.ones(len(order), bool)
+    first[1:] = demo[order[1:]] != demo[order[:-1]]
+    out_run[:] = -1
+    out_v[:] = -np.inf
+    out_t[:] = t_track
+    out_jumped[:] = False
+    out_blind[:] = t_blind + dt
+    for k in order[first]:
+        d = demo[k]
+        r = idx[k]
+        out_run[d] = r
+        out_v[d] = base[k] + node_score[k]
+        out_jumped[d] = reenter > cont[k]
+        out_t[d] = lo[k] if out_jumped[d] else at[k]
+        if run_speed[r] >= min_speed and run_hi[r] - run_lo[r] <= 2.0 * period:
+            out_blind[d] = 0.0
+    top = float(np.max(out_v))
+    if np.isfinite(top):
+        out_v -= top
+    np.maximum(out_v, 2.0 * jump, out=out_v)  # lost tracks wait at twice the jump cost below the best
+    _summarize_py(out_v, out_near, current, summary)
+
+
+def _distances(states, y, n_arms, wp, wq):
+    """Pose distance of every row of ``states`` (n, 7 L) to ``y`` (7 L,)."""
+    s = states.reshape(len(states), n_arms, POSE_SIZE)
+    o = y.reshape(n_arms, POSE_SIZE)
+    dp = np.sqrt(np.sum((s[:, :, :3] - o[None, :, :3]) ** 2, axis=-1))
+    dot = np.minimum(np.abs(np.sum(s[:, :, 3:] * o[None, :, 3:], axis=-1)), 1.0)
+    return np.sum(wp * dp + wq * 2.0 * np.arccos(dot), axis=-1)
+
+
+def _track_kernel(
+    kept, kept_scores, n_kept, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed,
+    y, n_arms, wp, wq, kd, t_track, t_blind, v_track, rate, dt, period, sigma_f, sigma_b, growth, jump, tolerance,
+    horizon, min_speed, current, out_t, out_blind, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
+    w_all, w_moving, select, run_dist,
+):  # fmt: skip
+    """One update of the per-demonstration tracks, as loops (compiled with numba).
+
+    For every demonstration ``d`` it picks the candidate run (a run of ``d`` in a
+    kept last-level node) that maximizes the track's score plus the node's
+    window score, less the run's distance beyond the demonstration's best match;
+    the track's score either continues from the last update, with a Gaussian
+    cost for the run's time off the time predicted at the operator's rate
+    (``sigma_f`` ahead, ``sigma_b`` behind, each widened by ``growth`` per second
+    the track has spent where the pose cannot time it, ``t_blind``), or
+    re-enters from the best track at the cost ``jump``. The track moves to the run's time nearest the prediction.
+
+    Independently of that prior, ``out_time`` and ``out_var`` are what the
+    leader's pose alone says about the time, for the tempo filter: the time of
+    the best-matching run within ``horizon`` of the prediction, with the variance
+    ``(tolerance / speed)^2`` of timing a pose known to ``tolerance`` on a leader
+    moving at ``speed``, where the demonstrated leader moves at least
+    ``min_speed``; elsewhere (a dwell, the slow end of a reach) the variance is
+    infinite: no measurement.
+
+    ``summary`` receives the best track (ties keep ``current``), the runner-up
+    and the nearest distance over all demonstrations. ``w_all``, ``w_moving``,
+    ``select`` (one per demo) and ``run_dist`` (one per run) are scratch space.
+    """
+    n_demos = t_track.shape[0]
+    best_prev = -np.inf
+    for d in range(n_demos):
+        if v_track[d] > best_prev:
+            best_prev = v_track[d]
+        out_near[d] = np.inf
+        out_run[d] = -1
+        out_v[d] = -np.inf
+        out_t[d] = t_track[d]
+        out_jumped[d] = False
+        out_time[d] = 0.0
+        out_var[d] = 0.0
+        w_all[d] = np.inf
+        w_moving[d] = -1.0
+        select[d] = -np.inf
+    reenter = best_prev + jump
+    for k in range(n_kept):  # pass 1: every demo's best distance
+        v = kept[k]
+        for r in range(run_start[v], run_stop[v]):
+            ds = _pose_distance_row(run_state, r, y, n_arms, wp, wq)
+            run_dist[r] = ds
+            d = run_demo[r]
+            if ds < out_near[d]:
+                out_near[d] = ds
+    for k in range(n_kept):  # pass 2: the pose's own timing, and the best run, per demo
+        v = kept[k]
+        score = kept_scores[k]
+        for r in range(run_start[v], run_stop[v]):
+            d = run_demo[r]
+            e = run_dist[r] - out_near[d]
+            pred = t_track[d] + rate * dt
+            if run_hi[r] >= pred - horizon and run_lo[r] <= pred + horizon and run_dist[r] < w_all[d]:
+                w_all[d] = run_dist[r]  # the best match near the prediction ...
+                w_moving[d] = r  # ... and its run
+            at = min(max(pred, run_lo[r]), run_hi[r])
+            off = at - pred
+            sig = sigma_f if off >= 0.0 else sigma_b
+            # time spent where the pose cannot time the leader widens the prior: a rate error accumulates
+            grown = growth * t_blind[d]
+            cont = v_track[d] - 0.5 * off * off / (sig * sig + grown * grown)
+            base = cont if cont >= reenter else reenter
+            penalty = (e - tolerance if e > tolerance else 0.0) + _IN_TOLERANCE_WEIGHT * min(e, tolerance)
+            sel = base + score - kd * penalty
+            if sel > select[d]:
+                select[d] = sel
+                out_run[d] = r
+                out_v[d] = base + score
+                out_jumped[d] = reenter > cont
+                out_t[d] = run_lo[r] if reenter > cont else at
+    top = -np.inf
+    for d in range(n_demos):
+        c = out_run[d]
+        informative = c >= 0 and run_speed[c] >= min_speed and run_hi[c] - run_lo[c] <= 2.0 * period
+        out_blind[d] = 0.0 if informative else t_blind[d] + dt
+        r = int(w_moving[d])
+        if r >= 0 and run_speed[r] >= min_speed and run_hi[r] - run_lo[r] <= 2.0 * period:
+            # the pose times the leader to about tolerance / speed where the demonstrated leader moves
+            spread = tolerance / run_speed[r]
+            out_time[d] = 0.5 * (run_lo[r] + run_hi[r])
+            out_var[d] = spread * spread + (run_hi[r] - run_lo[r] + period) ** 2 / 12.0
+        else:
+            out_time[d] = 0.0
+            out_var[d] = np.inf
+        if out_v[d] > top:
+            top = out_v[d]
+    for d in range(n_demos):
+        if top > -np.inf:
+            out_v[d] -= top
+        if out_v[d] < 2.0 * jump:
+            out_v[d] = 2.0 * jump
+    _summarize(out_v, out_near, current, summary)
+
+
+def _summarize_py(v, near, current, summary):
+    """``summary = [best track (ties keep current), runner-up (-1 if none), nearest distance]``."""
+    best = current
+    for d in range(v.shape[0]):
+        if v[d] > v[best]:
+            best = d
+    runner = -1
+    nearest = np.inf
+    for d in range(v.shape[0]):
+        if d != best and (runner < 0 or v[d] > v[runner]):
+            runner = d
+        if near[d] < nearest:
+            nearest = near[d]
+    summary[0] = best
+    summary[1] = runner
+    summary[2] = nearest
+
+
+_summarize = jit(_summarize_py) or _summarize_py
+
+
+def _pose_distance_row_py(states, s, y, n_arms, wp, wq):
+    """Pose distance between row ``s`` of ``states`` and ``y`` (scalar loops, for the kernels)."""
+    d = 0.0
+    for a in range(n_arms):
+        o = POSE_SIZE * a
+        dx = states[s, o] - y[o]
+        dy = states[s, o + 1] - y[o + 1]
+        dz = states[s, o + 2] - y[o + 2]
+        dot = abs(
+            states[s, o + 3] * y[o + 3] + states[s, o + 4] * y[o + 4] + states[s, o + 5] * y[o + 5]
+            + states[s, o + 6] * y[o + 6]
+        )  # fmt: skip
+        if dot > 1.0:
+            dot = 1.0
+        d += wp * math.sqrt(dx * dx + dy * dy + dz * dz) + wq * 2.0 * math.acos(dot)
+    return d
+
+
+_pose_distance_row = jit(_pose_distance_row_py) or _pose_distance_row_py
+_TRACK_KERNEL = jit(_track_kernel)
+
+class TempoRegression:
+    """The operator's rate as the weighted least-squares slope of demonstration time over wall time.
+
+    Keeps the last ``size`` measurements ``(wall time, demonstration time,
+    variance)``; a jump or switch starts afresh. Measurements come only where the
+    leader's pose times the demonstration well, so in a dwell the slope from the
+    last motion carries through unchanged. Running sums make an update O(1);
+    they are recomputed exactly once per ``size`` updates so rounding cannot build up.
+
+    Parameters
+    ----------
+    size : int
+        Measurements in the fit (at least 8 are needed for a slope).
+    """
+
+    __slots__ = ("size", "_x", "_y", "_w", "_n", "_head", "_sums", "_since", "_x0", "rate")
+
+    def __init__(self, size):
+        self.size = max(int(size), 8)
+        self._x = np.zeros(self.size)
+        self._y = np.zeros(self.size)
+        self._w = np.zeros(self.size)
+        self.reset(0.0)
+
+    def reset(self, rate):
+        """Forget every measurement; the rate is ``rate`` until there are enough."""
+        self.restart()
+        self.rate = float(rate)
+
+    def restart(self):
+        """Forget the measurements (the time jumped), keeping the rate."""
+        self._n = 0
+        self._head = 0
+        self._since = 0
+        self._sums = [0.0, 0.0, 0.0, 0.0, 0.0]  # w, w x, w y, w x x, w x y (x from _x0)
+        self._x0 = None
+
+    def update(self, wall, demo, variance, max_rate):
+        """Add a measurement (seconds, demonstration seconds, s^2) and refit the slope in ``[0, max_rate]``."""
+        if self._x0 is None:
+            self._x0 = wall
+        x, y, w = wall - self._x0, demo, 1.0 / variance
+        sums = self._sums
+        i = self._head
+        if self._n == self.size:  # the oldest measurement leaves the fit
+            ox, oy, ow = self._x[i], self._y[i], self._w[i]
+            sums[0] -= ow
+            sums[1] -= ow * ox
+            sums[2] -= ow * oy
+            sums[3] -= ow * ox * ox
+            sums[4] -= ow * ox * oy
+        self._x[i], self._y[i], self._w[i] = x, y, w
+        sums[0] += w
+        sums[1] += w * x
+        sums[2] += w * y
+        sums[3] += w * x * x
+        sums[4] += w * x * y
+        self._head = (i + 1) % self.size
+        self._n = min(self._n + 1, self.size)
+        self._since += 1
+        if self._since >= self.size:
+            self._resum()
+        if self._n < 8:
+            return
+        sw, sx, sy, sxx, sxy = sums
+        denominator = sw * sxx - sx * sx
+        if denominator <= 1e-12 * sw * sw:
+            return
+        self.rate = min(max((sw * sxy - sx * sy) / denominator, 0.0), max_rate)
+
+    def _resum(self):
+        n = self._n
+        x, y, w = self._x[:n], self._y[:n], self._w[:n]
+        self._sums = [float(w.sum()), float(w @ x), float(w @ y), float(w @ (x * x)), float(w @ (x * y))]
+        self._since = 0
+
+
+#: Recognizer states.
+WAITING, TRACKING, UNKNOWN = 0, 1, 2
+STATUS_NAMES = ("waiting", "tracking", "unknown")
+
+
+class Recognition:
+    """The recognizer's current answer (one object, updated in place by :meth:`Recognizer.observe`).
+
+    Attributes
+    ----------
+    status : int
+        :data:`WAITING` (window not yet full), :data:`TRACKING`, or :data:`UNKNOWN`
+        (the newest leader state is farther than ``unknown_distance`` from every
+        demonstrated leader state the search kept).
+    updated : bool
+        Whether the last observation produced a new answer (a new grid sample).
+    demo : int
+        Recognized demonstration (index into the model's labels).
+    time : float
+        ``t~``: seconds into that demonstration.
+    phase : float
+        Leader phase ``delta = t~ / tau_j`` in ``[0, 1]``.
+    rate : float
+        Estimated operator rate: demonstration seconds per second.
+    distance : float
+        Pose distance of the newest leader state to the nearest kept sample of the
+        recognized demonstration (metres-equivalent): the confidence.
+    nearest : float
+        The same over every demonstration.
+    runner_up : int
+        The next-best demonstration (-1 with a single one); ``runner_up_time`` its time.
+    margin : float
+        Score by which the recognized demonstration leads the runner-up.
+    switched, jumped : bool
+        The recognized demonstration changed at this update / its time jumped
+        (re-localized) rather than moved on.
+    sequence : ndarray of int64, shape (w,)
+        The leader sequence of the last search (last-level node ids).
+    """
+
+    __slots__ = (
+        "status", "updated", "demo", "time", "phase", "rate", "distance", "nearest", "runner_up",
+        "runner_up_time", "margin", "switched", "jumped", "sequence", "score", "updates",
+    )  # fmt: skip
+
+    def __init__(self, window):
+        self.sequence = np.zeros(window, np.int64)
+        self.clear()
+
+    def clear(self):
+        self.status = WAITING
+        self.updated = False
+        self.demo = 0
+        self.time = 0.0
+        self.phase = 0.0
+        self.rate = 1.0
+        self.distance = math.inf
+        self.nearest = math.inf
+        self.runner_up = -1
+        self.runner_up_time = 0.0
+        self.margin = math.inf
+        self.switched = False
+        self.jumped = False
+        self.score = -math.inf
+        self.updates = 0
+        self.sequence[:] = -1
+
+    @property
+    def status_name(self):
+        return STATUS_NAMES[self.status]
+
+
+class Recognizer:
+    """Online leader recognition: resampled window, hierarchical search, memory across windows.
+
+    Every observation goes into the :class:`ObservationWindow`; whenever a new
+    grid sample completes the window, the :class:`HierarchicalSearch` finds the
+    last level's candidate nodes and the per-demonstration *tracks* move on.
+
+    A track holds, for one demonstration, the time reached in it and a
+    max-product score (a Viterbi recursion over (demonstration, time) whose
+    candidates are the samples of the kept last-level nodes). A track moves
+    forward by the operator's estimated rate, with a Gaussian cost for
+    deviating from that prediction (``forward_spread`` ahead, the tighter
+    ``backward_spread`` behind: the phase moves forward), or re-enters anywhere
+    from the best track at the cost ``switch_cost``. The recognized demonstration
+    is the best track: it changes only when another one has gathered
+    ``switch_cost`` more evidence, consecutive windows being linked through the
+    tracks. Inside a node, sample distances within ``match_tolerance`` of the
+    best count as equal, so in a demonstrated dwell, where the leader's pose
+    cannot tell the time, the motion model advances the phase with elapsed time,
+    at most to the end of the dwell, where the samples of the next motion no
+    longer match a leader that has not moved.
+
+    Parameters
+    ----------
+    database : HierarchicalDatabase
+    period : float
+        The database's sample period, seconds.
+    settings : RecognitionSettings, optional
+    """
+
+    def __init__(self, database, period, settings=None):
+        self.settings = s = RecognitionSettings() if settings is None else settings
+        self.database = db = database
+        self.search = HierarchicalSearch(database, s)
+        self.period = float(period)
+        self.durations = np.ascontiguousarray(db.demo_durations, dtype=np.float64)
+        self.n_demos = len(self.durations)
+        self.observations = ObservationWindow(s.window, self.period, db.sample_state.shape[1], s.max_gap)
+        self.result = Recognition(s.window)
+        self.backend = self.search.backend
+        n = self.n_demos
+        self._t = np.zeros(n)
+        self._blind = np.zeros(n)
+        self._v = np.zeros(n)
+        self._t_new = np.zeros(n)
+        self._blind_new = np.zeros(n)
+        self._v_new = np.zeros(n)
+        self._near = np.zeros(n)
+        self._sample = np.zeros(n, np.int64)
+        self._jumped = np.zeros(n, np.bool_)
+        self._select = np.zeros(n)
+        self._time = np.zeros(n)
+        self._var = np.zeros(n)
+        self._w_all = np.zeros(n)
+        self._w_moving = np.zeros(n)
+        # a run is at most a quarter of the match tolerance wide: finer than anything the tracks tell apart
+        self.runs = runs = leader_runs(db, s.match_tolerance / 4.0)
+        self._run_dist = np.zeros(len(runs["first"]))
+        self._scratch = (np.zeros(n), np.zeros(n), np.zeros(n), self._run_dist)
+        self._run_speed = runs["speed"]
+        self._run_lo, self._run_hi = runs["lo"], runs["hi"]
+        self._tempo = TempoRegression(max(int(round(s.tempo_window / self.period)), 8))
+        self._args = (
+            runs["node_start"], runs["node_stop"], runs["state"], runs["demo"], runs["lo"], runs["hi"], runs["speed"],
+        )  # fmt: skip
+        self._geometry = (db.n_arms, db.position_weight, db.orientation_weight, s.distance_weight)
+        self._params = (
+            self.period, s.forward_spread, s.backward_spread, s.tempo_uncertainty, -s.switch_cost, s.match_tolerance,
+            _TIMING_HORIZON, s.tempo_speed,
+        )  # fmt: skip
+        self._summary = np.zeros(3)
+        self.reset()
+        if self.backend == "numba":
+            self._warm_up()
+
+    def _warm_up(self):
+        """Run the compiled kernels once (compilation happens here, never on the control path)."""
+        for row in self.database.sample_state[: 2 * self.settings.window]:
+            self.observe(self.observations.last_time + self.period if self.observations.count else 0.0, row)
+        self.reset()
+
+    def reset(self):
+        """Forget the leader's history: tracks back at the start of every demonstration."""
+        self.observations.reset()
+        self.result.clear()
+        self._t[:] = 0.0
+        self._blind[:] = 0.0
+        self._v[:] = 0.0
+        self._rate = self.settings.initial_rate
+        self._tempo.reset(self._rate)
+        self._clock = 0.0
+        self._demo = 0
+        self._last_grid = -math.inf
+
+    def observe(self, t, state):
+        """Take one leader observation and update the answer.
+
+        Parameters
+        ----------
+        t : float
+            Time stamp, seconds.
+        state : ndarray, shape (7 L,)
+            Leader state; non-finite entries make it a missing sample.
+
+        Returns
+        -------
+        Recognition
+            ``self.result``, updated in place.
+        """
+        r = self.result
+        new = self.observations.push(t, state)
+        r.updated = False
+        if new == 0 or not self.observations.ready:
+            return r
+        dt = self.observations.grid_time - self._last_grid if self._last_grid > -math.inf else self.period
+        self._last_grid = self.observations.grid_time
+        self._update(self.observations.window(), min(dt, self.settings.max_gap))
+        return r
+
+    def _update(self, window, dt):
+        s = self.settings
+        res = self.search.search(window, copy=False)
+        y = window[-1]
+        outputs = (
+            self._t_new, self._blind_new, self._v_new, self._near, self._sample, self._jumped, self._time, self._var,
+            self._summary,
+        )  # fmt: skip
+        if self.backend == "numba":
+            _TRACK_KERNEL(
+                res.kept, res.kept_scores, len(res.kept), *self._args, y, *self._geometry, self._t, self._blind,
+                self._v, self._rate, dt, *self._params, self._demo, *outputs, *self._scratch,
+            )  # fmt: skip
+        else:
+            _track_reference(
+                res.kept, res.kept_scores, *self._args, y, *self._geometry, self._t, self._blind, self._v,
+                self._rate, dt, *self._params, self._demo, *outputs,
+            )  # fmt: skip
+        # the new tracks become the current ones (swap buffers rather than copy)
+        self._t, self._t_new = self._t_new, self._t
+        self._blind, self._blind_new = self._blind_new, self._blind
+        self._v, self._v_new = self._v_new, self._v
+        best, runner, nearest = int(self._summary[0]), int(self._summary[1]), float(self._summary[2])
+        r = self.result
+        r.switched = best != self._demo and r.updates > 0
+        r.jumped = bool(self._jumped[best])
+        self._clock += dt
+        if r.switched or r.jumped or self._sample[best] < 0:
+            self._tempo.restart()
+        elif self._var[best] < math.inf:
+            # what the leader's pose says about the time, whatever the prior: precise where the
+            # demonstrated leader moves, nothing inside a dwell (whose samples all look alike)
+            self._tempo.update(self._clock, self._time[best], self._var[best], s.max_rate)
+        self._rate = self._tempo.rate
+        self._demo = best
+        tau = self.durations[best]
+        t = float(self._t[best])
+        r.updated = True
+        r.updates += 1
+        r.demo = best
+        r.time = t if 0.0 <= t <= tau else min(max(t, 0.0), tau)
+        r.phase = r.time / tau
+        r.rate = self._rate
+        r.distance = float(self._near[best])
+        r.nearest = nearest
+        r.runner_up = runner
+        if runner >= 0:
+            r.runner_up_time = float(self._t[runner])
+            r.margin = float(self._v[best] - self._v[runner])
+        else:
+            r.runner_up_time, r.margin = 0.0, math.inf
+        r.sequence[:] = res.sequence
+        r.score = res.score
+        r.status = TRACKING if nearest <= s.unknown_distance else UNKNOWN

@@ -752,8 +752,32 @@ class OperatorProfile:
         return out
 
 
-def _speed_function(profile, duration, rng):
-    """The profile's speed factor as a vectorized function of phase."""
+def _moving_progress(demo, arms):
+    """Fraction of a demonstration's leader path length travelled, as a function of phase.
+
+    Constant through every dwell: the operator's tempo wanders with the work
+    done, not while the leader waits (see :func:`_speed_function`).
+    """
+    speed = leader_speed(demo, arms)
+    arc = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(demo.t))])
+    phase = demo.phase
+
+    def fn(ph):
+        return np.interp(ph, phase, arc / arc[-1]) if arc[-1] > 0 else np.asarray(ph, dtype=float)
+
+    fn.moving_fraction = float(np.mean(speed >= MIN_PAUSE_LEADER_SPEED)) if arc[-1] > 0 else 1.0
+    return fn
+
+
+def _speed_function(profile, duration, rng, progress=None):
+    """The profile's speed factor as a vectorized function of phase.
+
+    A wandering tempo is a smooth random function of the leader's *moving
+    progress* (``progress(phase)``, the fraction of the leader path travelled),
+    so it holds still while the demonstrated leader dwells: an operator holding
+    the leader still while the follower works reveals no tempo through the
+    leader's pose, and one that changed there could be followed by no method.
+    """
     base = profile.speed
     if callable(base):
         base_fn = base
@@ -772,17 +796,21 @@ def _speed_function(profile, duration, rng):
         return base_fn
     lo, hi = profile.wander
     n = 4
-    # components with periods around wander_period (demo seconds), as cycles per unit phase
-    cycles = duration / (profile.wander_period * rng.uniform(0.6, 1.6, n))
+    # components with periods around wander_period (demo seconds of motion), as cycles per unit of progress
+    moving = duration * getattr(progress, "moving_fraction", 1.0)
+    cycles = moving / (profile.wander_period * rng.uniform(0.6, 1.6, n))
     offset = rng.uniform(0.0, 2.0 * np.pi, n)
     weight = rng.uniform(0.5, 1.0, n)
     grid = np.linspace(0.0, 1.0, 4001)
     raw = np.sum(weight * np.sin(2.0 * np.pi * cycles * grid[:, None] + offset), axis=1)
     rmin, rmax = raw.min(), raw.max()
 
+    progress = (lambda ph: ph) if progress is None else progress
+
     def fn(phase):
         phase = np.asarray(phase, dtype=float)
-        r = np.sum(weight * np.sin(2.0 * np.pi * cycles * phase[..., None] + offset), axis=-1)
+        u = np.asarray(progress(phase), dtype=float)
+        r = np.sum(weight * np.sin(2.0 * np.pi * cycles * u[..., None] + offset), axis=-1)
         x = np.clip((r - rmin) / (rmax - rmin), 0.0, 1.0)  # exactly spans [0, 1] on the grid
         return base_fn(phase) * np.exp(np.log(lo) + x * (np.log(hi) - np.log(lo)))
 
@@ -1015,7 +1043,7 @@ def simulate_operator(demos, demo, profile=None, rate=500.0, seed=0, name=None):
     ja = _demo_index(demos, demo, "demo")
     leaders, followers = demos.task.leaders, demos.task.followers
     wander_rng, noise_rng, flip_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(3))
-    speed_fn = _speed_function(profile, demos[ja].duration, wander_rng)
+    speed_fn = _speed_function(profile, demos[ja].duration, wander_rng, _moving_progress(demos[ja], leaders))
     ramp = profile.pause_ramp
 
     if profile.switch_to is None:

@@ -1,0 +1,576 @@
+"""The cooperative follower: recognition and DMPs joined, tick by tick (DESIGN §4.5).
+
+Every control tick the :class:`~coarm.recognition.Recognizer` takes the leader's
+pose and says which demonstration ``j`` is under way and how far along it is
+(leader phase ``delta``); the follower's DMPs (:class:`~coarm.dmp.DMPIntegrator`)
+know how far along the follower is (``delta~``). The speed-scaling law of the
+paper turns ``Delta delta = delta~ - delta`` into the factor ``nu`` that
+multiplies the DMP time constant (``tau = tau_j nu``):
+
+    nu(Dd) = exp(K_p Dd)                              Dd > 0   (ahead: brake hard, halt)
+    nu(Dd) = exp(K_n Dd + log(1 - nu_min)) + nu_min   Dd <= 0  (behind: up to 1/nu_min faster)
+
+``delta`` is used only through ``nu``, never to set the follower's pose: that is
+what keeps the motion smooth. This module is the one place that joins the
+recognizer and the DMPs.
+
+Beyond the paper (each a setting, each measured by ``coarm evaluate``):
+
+* **Feed-forward of the operator's rate.** With the paper's law alone a follower
+  keeping pace with an operator at ``1.6x`` must lag until ``1/nu(Dd) = 1.6``
+  (``Dd ~ -0.013``, a third of a second of a 22 s task). The recognizer
+  estimates the operator's rate ``r^`` (demo seconds per second); the follower
+  runs at ``r = r^ + r_ref (1/nu(Dd) - 1)`` with ``r_ref = max(r^,
+  catch_up_floor)``: at ``Dd = 0`` exactly the operator's rate, behind up to
+  ``1/nu_min`` times it, ahead it stops, and an operator who halts halts the
+  follower exactly (the paper's law only slows it ever more).
+* **Smooth speed.** The rate is slew-limited (``rate_slew``) and the time
+  scaling may not add more than ``max_linear_acceleration``; together with the
+  DMPs' cross-fade on a switch this keeps acceleration bounded.
+* **Limits.** The rate is capped so the commanded follower speed stays within
+  ``max_linear_velocity`` and ``max_angular_velocity``: the follower slows along
+  its path rather than leaving it.
+* **Holding.** A leader far from every demonstration (``unknown_distance``), a
+  missing leader stream (``missing_timeout``) or ambiguous evidence (two
+  demonstrations scoring within ``ambiguity_margin`` whose follower targets
+  differ by more than ``ambiguity_distance``) brings the rate to zero: the
+  follower decelerates and holds, never guesses.
+* **Switching.** When the recognized demonstration changes, the DMPs switch
+  (state kept, drive cross-faded) and the progress continues from the point of
+  the new demonstration's follower path nearest to where the follower is, close
+  to the leader's phase: at a shared rest pose the follower need not run
+  through a whole demonstration to get back in step.
+
+Ablations (``synthesis``, ``speed_adaptation``) reproduce what the paper argues
+in words: without speed adaptation the follower runs at demonstration speed and
+overtakes; with the pose set at ``delta`` instead of a DMP it jumps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._settings import SettingsBase, setting
+from .dmp import DMPIntegrator
+from .geometry import POSE_SIZE, quaternion_angle, slerp
+from .recognition import TRACKING, UNKNOWN, WAITING, Recognizer
+
+#: ``nu`` reported for a halted follower (the time constant is then infinite).
+NU_HALTED = 1e6
+
+#: Follower states per tick.
+STARTING, FOLLOWING, HOLDING_UNKNOWN, HOLDING_MISSING, HOLDING_AMBIGUOUS = range(5)
+FOLLOWER_STATUS = ("starting", "following", "holding-unknown", "holding-missing", "holding-ambiguous")
+
+
+@dataclass(frozen=True)
+class FollowerSettings(SettingsBase):
+    """How the follower turns recognition into motion."""
+
+    nu_min: float = setting(0.1, "smallest speed factor: the follower catches up at most 1/nu_min times faster",
+                            low=1e-3, high=1.0, low_open=True)  # fmt: skip
+    k_negative: float = setting(40.0, "K_n: slope of the speed law behind the leader", unit="1/phase", low=0.0)
+    k_positive: float = setting(1000.0, "K_p: slope of the speed law ahead of the leader", unit="1/phase", low=0.0)
+    speed_adaptation: bool = setting(True, "adapt the follower's speed to the leader (off: demo speed, an ablation)")
+    feedforward: bool = setting(True, "feed the operator's estimated rate forward (off: the paper's law alone)")
+    catch_up_floor: float = setting(
+        0.25, "rate the catch-up scales with when the operator is still", unit="demo s/s", low=0.0
+    )
+    rate_slew: float = setting(8.0, "fastest change of the follower's rate", unit="1/s", low=0.0, low_open=True)
+    max_linear_velocity: float = setting(0.25, "follower speed limit (0: none)", unit="m/s", low=0.0)
+    max_angular_velocity: float = setting(3.0, "follower angular speed limit (0: none)", unit="rad/s", low=0.0)
+    max_linear_acceleration: float = setting(
+        3.0, "acceleration the time scaling may add (0: no limit)", unit="m/s^2", low=0.0
+    )
+    synthesis: str = setting("dmp", "follower motion: DMPs, or the demonstrated pose at delta (an ablation)",
+                             choices=("dmp", "pose-at-phase"))  # fmt: skip
+    missing_timeout: float = setting(0.05, "hold when no valid leader sample came for this long", unit="s", low=0.0)
+    ambiguity_margin: float = setting(
+        5.0, "demonstrations scoring within this of each other are ambiguous", unit="score", low=0.0
+    )
+    ambiguity_distance: float = setting(
+        0.005, "... and matter when their follower targets differ by more than this", unit="m", low=0.0
+    )
+    projection_window: float = setting(
+        3.0, "on a switch, look this far around the leader's time for the nearest follower pose", unit="s", low=0.0
+    )
+
+
+def speed_factor(delta_delta, nu_min=0.1, k_negative=40.0, k_positive=1000.0):
+    """The paper's speed-scaling law ``nu(Delta delta)`` (DESIGN §4.5, paper eq. 13).
+
+    Parameters
+    ----------
+    delta_delta : float or ndarray
+        Follower progress minus leader phase, ``delta~ - delta`` (fractions of the demo).
+    nu_min : float
+        Smallest value, in (0, 1].
+    k_negative, k_positive : float
+        Slopes behind and ahead, per unit phase.
+
+    Returns
+    -------
+    nu : float or ndarray
+        The time-constant factor, in ``[nu_min, inf)``; 1 at ``Delta delta = 0``.
+        Far ahead it overflows to ``inf``: a halt.
+    """
+    if np.ndim(delta_delta) == 0:
+        dd = float(delta_delta)
+        if dd > 0.0:
+            return math.exp(k_positive * dd) if k_positive * dd < 700.0 else math.inf
+        return math.exp(k_negative * dd + math.log1p(-nu_min)) + nu_min if nu_min < 1.0 else 1.0
+    dd = np.asarray(delta_delta, dtype=float)
+    with np.errstate(over="ignore"):
+        ahead = np.exp(k_positive * np.maximum(dd, 0.0))
+    behind = np.exp(k_negative * np.minimum(dd, 0.0) + np.log1p(-min(nu_min, 1.0 - 1e-16))) + nu_min
+    return np.where(dd > 0.0, ahead, behind)
+
+
+class FollowerCommand:
+    """One tick's command (returned by :meth:`Follower.step`; it owns its arrays).
+
+    Attributes
+    ----------
+    t : float
+        Tick time, seconds.
+    poses : ndarray, shape (n_followers, 7)
+        Follower poses ``[x y z qw qx qy qz]``.
+    scalars : ndarray, shape (n_scalars,)
+        Scalar channels in the model's order (``model.scalar_channels``).
+    velocity : ndarray, shape (n_followers, 6)
+        Linear (m/s) and angular (rad/s) velocities.
+    demo : int
+        Demonstration being replayed; ``label`` its name.
+    phase : float
+        Follower progress ``delta~``.
+    leader_phase : float
+        Leader phase ``delta`` of the recognized demonstration.
+    nu : float
+        Speed factor of this tick (``tau = tau_j nu``; :data:`NU_HALTED` when halted).
+    status : str
+        One of :data:`FOLLOWER_STATUS`.
+    """
+
+    __slots__ = ("t", "poses", "scalars", "velocity", "demo", "label", "phase", "leader_phase", "nu", "status")
+
+    def __init__(self, t, poses, scalars, velocity, demo, label, phase, leader_phase, nu, status):
+        self.t, self.poses, self.scalars, self.velocity = t, poses, scalars, velocity
+        self.demo, self.label, self.phase, self.leader_phase = demo, label, phase, leader_phase
+        self.nu, self.status = nu, status
+
+    def __repr__(self):
+        p = self.poses[0, :3] * 1000
+        return (
+            f"FollowerCommand(t={self.t:.4f}, demo={self.label!r}, phase={self.phase:.4f}, "
+            f"leader_phase={self.leader_phase:.4f}, nu={self.nu:.3g}, {self.status}, "
+            f"position_mm=[{p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}])"
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class FollowRun:
+    """A whole leader stream run through the follower (:meth:`Follower.run`).
+
+    Attributes
+    ----------
+    t : ndarray, shape (k,)
+    poses : ndarray, shape (k, n_followers, 7)
+    scalars : ndarray, shape (k, n_scalars)
+    velocity : ndarray, shape (k, n_followers, 6)
+    demo : ndarray of int, shape (k,)
+    phase, leader_phase, nu, rate : ndarray, shape (k,)
+    status : ndarray of int8, shape (k,)
+        Index into :data:`FOLLOWER_STATUS`.
+    recognized : ndarray of bool, shape (k,)
+        Ticks at which the recognizer produced a new answer.
+    distance : ndarray, shape (k,)
+        The recognizer's confidence distance (metres-equivalent).
+    tick_seconds : ndarray, shape (k,)
+        Wall-clock time each :meth:`Follower.step_into` took.
+    backward_ticks : int
+        Ticks ignored because their time stamp did not increase.
+    labels : tuple of str
+        Demonstration labels (``labels[demo]``).
+    """
+
+    t: np.ndarray
+    poses: np.ndarray
+    scalars: np.ndarray
+    velocity: np.ndarray
+    demo: np.ndarray
+    phase: np.ndarray
+    leader_phase: np.ndarray
+    nu: np.ndarray
+    rate: np.ndarray
+    status: np.ndarray
+    recognized: np.ndarray
+    distance: np.ndarray
+    tick_seconds: np.ndarray
+    backward_ticks: int
+    labels: tuple
+
+    @property
+    def states(self):
+        """ndarray, shape (k, 7 n_followers): follower poses side by side."""
+        return self.poses.reshape(len(self.t), -1)
+
+
+class Follower:
+    """The online follower controller: one per running task.
+
+    Parameters
+    ----------
+    model : Model
+        A fitted model (:func:`coarm.fit` or :func:`coarm.load`).
+    settings : FollowerSettings, optional
+        Default: the model's.
+    recognition : RecognitionSettings, optional
+        Default: the model's.
+
+    Notes
+    -----
+    :meth:`step` (and :meth:`step_into`) is the per-tick path: it allocates
+    nothing it can avoid, never compiles (the kernels are compiled here, at
+    construction) and never does I/O. Call it at the control rate with the
+    leader's pose; time stamps need not be uniform. A tick whose time does not
+    increase is ignored (the previous command is repeated) and counted in
+    :attr:`backward_ticks`.
+    """
+
+    def __init__(self, model, settings=None, recognition=None):
+        self.model = model
+        self.settings = s = model.settings.follower if settings is None else settings
+        self.recognizer = Recognizer(
+            model.database, model.sample_period, model.settings.recognition if recognition is None else recognition
+        )
+        self.dmp = DMPIntegrator(model.dmps, model.settings.dmp)
+        dm = model.dmps
+        self.n_followers = dm.n_arms
+        self.n_scalars = dm.n_scalars
+        self.labels = tuple(model.labels)
+        self.durations = np.asarray(dm.duration, dtype=float)
+        self._d = dm.n_linear
+        self._pose = np.zeros((self.n_followers, POSE_SIZE))
+        self._velocity = np.zeros((self.n_followers, 6))
+        self._scalars = np.zeros(self.n_scalars)
+        self._nan_state = np.full(model.database.sample_state.shape[1], np.nan)
+        self._limits = (s.max_linear_velocity, s.max_angular_velocity)
+        # per demonstration, its follower samples (times, positions (n, A, 3)): cheap target look-ups
+        off = dm.sample_offset
+        self._sample_times = [dm.sample_elapsed[off[j] : off[j + 1]] for j in range(dm.n_demos)]
+        self._sample_positions = [
+            dm.sample_value[off[j] : off[j + 1], : 3 * self.n_followers].reshape(-1, self.n_followers, 3)
+            for j in range(dm.n_demos)
+        ]
+        self._target_a = np.zeros((self.n_followers, 3))
+        self._target_b = np.zeros((self.n_followers, 3))
+        self.reset()
+
+    # -- state ------------------------------------------------------------------------------
+    def reset(self):
+        """Start afresh: the follower at the start of the first demonstration, holding."""
+        self.recognizer.reset()
+        self.dmp.reset(0, 0.0)
+        self._t = -math.inf
+        self._t_valid = -math.inf
+        self._rate = 0.0
+        self._nu = NU_HALTED
+        self._status = STARTING
+        self._started = False
+        self._held_phase = 0.0
+        self.backward_ticks = 0
+        self._read_out()
+
+    @property
+    def status(self):
+        """The follower's state after the last tick (one of :data:`FOLLOWER_STATUS`)."""
+        return FOLLOWER_STATUS[self._status]
+
+    # -- the per-tick path ------------------------------------------------------------------
+    def step(self, t, leader_state):
+        """Advance one control tick.
+
+        Parameters
+        ----------
+        t : float
+            Time stamp of the leader sample, seconds.
+        leader_state : array-like, shape (7 L,)
+            Leader pose(s) ``[x y z qw qx qy qz]`` per leader arm, in the model's
+            leader order; a non-finite entry marks a missing sample.
+
+        Returns
+        -------
+        FollowerCommand
+        """
+        self.step_into(float(t), np.asarray(leader_state, dtype=float))
+        return FollowerCommand(
+            self._t if self._t > -math.inf else float(t), self._pose.copy(), self._scalars.copy(),
+            self._velocity.copy(), self.dmp.demo, self.labels[self.dmp.demo], self._phase_out(),
+            self._leader_phase, self._nu, FOLLOWER_STATUS[self._status],
+        )  # fmt: skip
+
+    def step_into(self, t, leader_state):
+        """Advance one tick; read the result from :attr:`pose`, :attr:`scalars`, ... (no allocation)."""
+        if not t > self._t:
+            self.backward_ticks += self._t > -math.inf
+            return
+        dt = t - self._t if self._t > -math.inf else 0.0
+        self._t = t
+        s = self.settings
+        rec = self.recognizer.observe(t, leader_state)
+        if self.recognizer.observations.last_time == t:
+            self._t_valid = t
+        dmp = self.dmp
+        if rec.status == WAITING:
+            status = STARTING if not self._started else HOLDING_MISSING
+        elif t - self._t_valid > s.missing_timeout:
+            status = HOLDING_MISSING
+        elif rec.status == UNKNOWN:
+            status = HOLDING_UNKNOWN
+        else:
+            status = FOLLOWING
+            if rec.updated:
+                if rec.demo != dmp.demo or not self._started:
+                    self._switch(rec)
+                self._started = True
+                if self._ambiguous(rec):
+                    status = HOLDING_AMBIGUOUS
+            elif self._status == HOLDING_AMBIGUOUS:
+                status = HOLDING_AMBIGUOUS
+        self._status = status
+        if rec.status != WAITING and rec.demo == dmp.demo:
+            self._leader_phase = rec.phase
+        target = self._target_rate(rec) if status == FOLLOWING else 0.0
+        self._advance(dt, target, rec)
+        self._read_out()
+
+    def _target_rate(self, rec):
+        """The rate (``1/nu``) the speed law asks for this tick."""
+        s = self.settings
+        if not s.speed_adaptation:
+            return 1.0
+        dd = self.dmp.progress - self._leader_phase
+        gain = 1.0 / speed_factor(dd, s.nu_min, s.k_negative, s.k_positive)
+        if not s.feedforward:
+            return gain
+        ref = max(rec.rate, s.catch_up_floor)
+        return max(rec.rate + ref * (gain - 1.0), 0.0)
+
+    def _advance(self, dt, target, rec):
+        """Slew the rate toward ``target`` within the limits and step the DMPs by ``dt``."""
+        s = self.settings
+        if dt <= 0.0:
+            return
+        lin, ang = self.dmp.path_speed()
+        rate = self._rate
+        step = s.rate_slew * dt
+        if s.max_linear_acceleration > 0.0 and lin > 0.0:
+            step = min(step, s.max_linear_acceleration * dt / lin)
+        if target > rate + step:
+            rate += step
+        elif target < rate - step:
+            rate -= step
+        else:
+            rate = target
+        rate = min(rate, self._rate_limit(lin, ang))
+        self._rate = rate
+        if s.synthesis == "dmp":
+            self._nu = 1.0 / rate if rate > 1.0 / NU_HALTED else NU_HALTED
+            self.dmp.step(dt, self._nu if self._nu < NU_HALTED else math.inf)
+        else:
+            self._nu = 1.0
+            self._held_phase = self._leader_phase if self._status == FOLLOWING else self._held_phase
+
+    def _rate_limit(self, lin, ang):
+        """The highest rate at which commanded speeds ``rate * (lin, ang)`` stay within the limits."""
+        v_max, w_max = self._limits
+        limit = math.inf
+        if v_max > 0.0 and lin > 0.0:
+            limit = v_max / lin
+        if w_max > 0.0 and ang > 0.0:
+            limit = min(limit, w_max / ang)
+        return limit
+
+    def _ambiguous(self, rec):
+        """Two demonstrations nearly tied whose follower targets differ: wait rather than guess."""
+        s = self.settings
+        if rec.runner_up < 0 or rec.margin >= s.ambiguity_margin:
+            return False
+        a = self._demonstrated_position(rec.demo, rec.time, self._target_a)
+        b = self._demonstrated_position(rec.runner_up, rec.runner_up_time, self._target_b)
+        worst = 0.0
+        for i in range(self.n_followers):
+            dx, dy, dz = a[i, 0] - b[i, 0], a[i, 1] - b[i, 1], a[i, 2] - b[i, 2]
+            worst = max(worst, dx * dx + dy * dy + dz * dz)
+        return math.sqrt(worst) > s.ambiguity_distance
+
+    def _demonstrated_position(self, j, elapsed, out):
+        """The demonstrated follower positions of demo ``j`` at ``elapsed`` seconds into ``out`` (A, 3)."""
+        te = self._sample_times[j]
+        i = min(max(int(np.searchsorted(te, elapsed, side="right")) - 1, 0), len(te) - 2)
+        f = min(max((elapsed - te[i]) / (te[i + 1] - te[i]), 0.0), 1.0)
+        rows = self._sample_positions[j]
+        np.subtract(rows[i + 1], rows[i], out=out)
+        out *= f
+        out += rows[i]
+        return out
+
+    def _switch(self, rec):
+        """Switch the DMPs to the recognized demonstration, continuing from the nearest follower pose."""
+        j = rec.demo
+        progress = nearest_progress(
+            self.model.dmps, j, self._pose, rec.time, self.settings.projection_window
+        )
+        self.dmp.switch(j, progress)
+        self._leader_phase = rec.phase
+
+    def _phase_out(self):
+        if self.settings.synthesis != "dmp":
+            return min(max(self._held_phase, 0.0), 1.0)
+        return min(max(self.dmp.progress, 0.0), 1.0)
+
+    def _read_out(self):
+        if self.settings.synthesis == "dmp":
+            self.dmp.read_pose(self._pose)
+            self.dmp.read_velocity(self._velocity)
+            self._scalars[:] = self.dmp.scalars
+            if not hasattr(self, "_leader_phase"):
+                self._leader_phase = 0.0
+            return
+        # the ablation: the demonstrated pose at the leader's phase, no dynamics in between
+        if not hasattr(self, "_leader_phase"):
+            self._leader_phase = 0.0
+        j = self.dmp.demo if self._status == STARTING else self.recognizer.result.demo
+        lin, _, q, _ = self.model.dmps.demonstrated(j, self._held_phase)
+        self._pose[:, :3] = lin[0, : 3 * self.n_followers].reshape(-1, 3)
+        self._pose[:, 3:] = q[0]
+        self._scalars[:] = lin[0, 3 * self.n_followers :]
+        self._velocity[:] = 0.0
+
+    # -- read-out ---------------------------------------------------------------------------
+    @property
+    def pose(self):
+        """ndarray, shape (n_followers, 7): the last command's poses (a view)."""
+        return self._pose
+
+    @property
+    def scalars(self):
+        """ndarray, shape (n_scalars,): the last command's scalar channels (a view)."""
+        return self._scalars
+
+    # -- a whole stream ---------------------------------------------------------------------
+    def run(self, t, states, progress=None):
+        """Run a whole leader stream through the controller, tick by tick, from a reset.
+
+        Parameters
+        ----------
+        t : ndarray, shape (k,)
+            Tick times, seconds.
+        states : ndarray, shape (k, 7 L)
+            Leader states (NaN where missing).
+        progress : callable, optional
+            Called as ``progress(done, total)`` every few thousand ticks.
+
+        Returns
+        -------
+        FollowRun
+        """
+        import time
+
+        t = np.asarray(t, dtype=float)
+        states = np.asarray(states, dtype=float)
+        k = len(t)
+        a, sc = self.n_followers, self.n_scalars
+        out = {
+            "poses": np.empty((k, a, POSE_SIZE)),
+            "scalars": np.empty((k, sc)),
+            "velocity": np.empty((k, a, 6)),
+            "demo": np.empty(k, np.int64),
+            "phase": np.empty(k),
+            "leader_phase": np.empty(k),
+            "nu": np.empty(k),
+            "rate": np.empty(k),
+            "status": np.empty(k, np.int8),
+            "recognized": np.empty(k, bool),
+            "distance": np.empty(k),
+            "tick_seconds": np.empty(k),
+        }
+        self.reset()
+        clock = time.perf_counter
+        rec = self.recognizer.result
+        for i in range(k):
+            start = clock()
+            self.step_into(t[i], states[i])
+            out["tick_seconds"][i] = clock() - start
+            out["poses"][i] = self._pose
+            out["scalars"][i] = self._scalars
+            out["velocity"][i] = self._velocity
+            out["demo"][i] = self.dmp.demo if self.settings.synthesis == "dmp" else rec.demo
+            out["phase"][i] = self._phase_out()
+            out["leader_phase"][i] = self._leader_phase
+            out["nu"][i] = self._nu
+            out["rate"][i] = self._rate
+            out["status"][i] = self._status
+            out["recognized"][i] = rec.updated
+            out["distance"][i] = rec.distance if rec.status != WAITING else np.nan
+            if progress is not None and (i + 1) % 5000 == 0:
+                progress(i + 1, k)
+        return FollowRun(t=t, backward_ticks=self.backward_ticks, labels=self.labels, **out)
+
+
+def nearest_progress(dmps, demo, poses, elapsed, window):
+    """Progress in a demonstration whose follower pose is nearest to given poses, near a time.
+
+    Candidates are the demonstrated follower samples within ``window`` seconds of
+    ``elapsed``; the distance is summed over follower arms (position in metres
+    plus 0.03 m per radian), and ties (a follower at rest over a stretch of the
+    demonstration) go to the sample nearest in time to ``elapsed``.
+
+    Parameters
+    ----------
+    dmps : FollowerDMPs
+    demo : int
+    poses : ndarray, shape (A, 7)
+    elapsed : float
+        Seconds into the demonstration where the leader is.
+    window : float
+        Seconds.
+
+    Returns
+    -------
+    float
+        Progress ``s / tau_j`` in ``[0, 1]``.
+    """
+    lo, hi = int(dmps.sample_offset[demo]), int(dmps.sample_offset[demo + 1])
+    te = dmps.sample_elapsed[lo:hi]
+    a = lo + int(np.searchsorted(te, elapsed - window, side="left"))
+    b = lo + int(np.searchsorted(te, elapsed + window, side="right"))
+    if b <= a:
+        return float(min(max(elapsed / dmps.duration[demo], 0.0), 1.0))
+    n_arms, d = dmps.n_arms, dmps.n_linear
+    value = dmps.sample_value[a:b]
+    pos = value[:, : 3 * n_arms].reshape(-1, n_arms, 3)
+    quat = value[:, d:].reshape(-1, n_arms, 4)
+    dist = np.linalg.norm(pos - poses[None, :, :3], axis=2) + 0.03 * quaternion_angle(quat, poses[None, :, 3:])
+    cost = dist.sum(axis=1)
+    # within 0.1 mm of the best counts as a tie: choose the time nearest the leader's
+    ties = np.flatnonzero(cost <= cost.min() + 1e-4)
+    best = ties[np.argmin(np.abs(dmps.sample_elapsed[a + ties] - elapsed))]
+    return float(min(max(dmps.sample_elapsed[a + best] / dmps.duration[demo], 0.0), 1.0))
+
+
+__all__ = [
+    "FOLLOWER_STATUS",
+    "Follower",
+    "FollowerCommand",
+    "FollowerSettings",
+    "FollowRun",
+    "NU_HALTED",
+    "TRACKING",
+    "nearest_progress",
+    "slerp",
+    "speed_factor",
+]

@@ -1,0 +1,311 @@
+"""The model: hierarchical database of leader motion plus follower DMPs, fitted, saved, loaded.
+
+:func:`fit` learns a :class:`Model` from a :class:`~coarm.demonstrations.DemonstrationSet`;
+:meth:`Model.save` writes it as a NumPy ``.npz`` archive and :func:`load` reads it
+back. The archive holds plain numeric and text arrays only, is read with
+``allow_pickle=False`` (opening a model never executes code), is checked
+completely on load (a crafted file cannot make the controller index out of
+bounds), and is byte-for-byte the same for the same demonstrations and
+settings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+
+from . import __version__
+from .database import DatabaseSettings, HierarchicalDatabase, database_from_demonstrations
+from .demonstrations import Task
+from .dmp import DMPSettings, FollowerDMPs, fit_follower_dmps
+from .errors import ModelFileError, SettingsError
+from .follower import Follower, FollowerSettings
+from .io import read_npz, write_npz
+from .recognition import RecognitionSettings
+
+#: Identifies a coarm model archive.
+MODEL_FORMAT = "coarm-model"
+#: Version of the archive layout; a loader refuses other versions.
+FORMAT_VERSION = 1
+
+_SECTIONS = {
+    "database": DatabaseSettings,
+    "recognition": RecognitionSettings,
+    "dmp": DMPSettings,
+    "follower": FollowerSettings,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """Every setting of a model, by component.
+
+    Parameters
+    ----------
+    database : DatabaseSettings
+        How the hierarchical database is built (fit time).
+    recognition : RecognitionSettings
+        How it is searched and how recognition is tracked over time (run time).
+    dmp : DMPSettings
+        How follower DMPs are fitted and integrated.
+    follower : FollowerSettings
+        How the follower turns recognition into motion (run time).
+    """
+
+    database: DatabaseSettings = dataclasses.field(default_factory=DatabaseSettings)
+    recognition: RecognitionSettings = dataclasses.field(default_factory=RecognitionSettings)
+    dmp: DMPSettings = dataclasses.field(default_factory=DMPSettings)
+    follower: FollowerSettings = dataclasses.field(default_factory=FollowerSettings)
+
+    def to_dict(self):
+        """``{section: {name: value}}``."""
+        return {name: getattr(self, name).to_dict() for name in _SECTIONS}
+
+    @classmethod
+    def from_dict(cls, values):
+        """Build from :meth:`to_dict` output; missing names take their defaults.
+
+        Raises
+        ------
+        SettingsError
+            Unknown section or setting, or a value out of range.
+        """
+        unknown = sorted(set(values) - set(_SECTIONS))
+        if unknown:
+            raise SettingsError(f"unknown settings section {unknown[0]!r}")
+        return cls(**{name: kind.from_dict(values.get(name, {})) for name, kind in _SECTIONS.items()})
+
+    def replace(self, **changes):
+        """A copy with settings changed, named ``section__name`` or by their unique plain name.
+
+        Examples
+        --------
+        >>> Settings().replace(spread_threshold=0.002, follower__feedforward=False)  # doctest: +SKIP
+        """
+        values = self.to_dict()
+        for key, value in changes.items():
+            if "__" in key:
+                section, name = key.split("__", 1)
+            else:
+                owners = [sec for sec, kind in _SECTIONS.items() if key in {f.name for f in dataclasses.fields(kind)}]
+                if not owners:
+                    raise SettingsError(f"unknown setting {key!r}")
+                if len(owners) > 1:
+                    raise SettingsError(f"setting {key!r} is ambiguous: say {owners[0]}__{key} or {owners[1]}__{key}")
+                section, name = owners[0], key
+            if section not in values or name not in values[section]:
+                raise SettingsError(f"unknown setting {section}.{name}")
+            values[section][name] = value
+        return Settings.from_dict(values)
+
+    def to_json(self):
+        """Canonical JSON, as stored in model files."""
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+
+class Model:
+    """A fitted model: what the follower controller needs, nothing else.
+
+    Attributes
+    ----------
+    task : Task
+    labels : tuple of str
+        Demonstration labels, in order.
+    durations : ndarray, shape (n_demos,)
+        ``tau_j``, seconds.
+    sample_period : float
+        Median sample period of the demonstrations, seconds (the recognizer
+        resamples observations to it).
+    scalar_channels : tuple of str
+        Follower scalar channels as ``arm.channel``, in command order.
+    database : HierarchicalDatabase
+    dmps : FollowerDMPs
+    settings : Settings
+    """
+
+    def __init__(self, task, labels, sample_period, database, dmps, settings):
+        self.task = task
+        self.labels = tuple(labels)
+        self.sample_period = float(sample_period)
+        self.database = database
+        self.dmps = dmps
+        self.settings = settings
+        self.durations = np.asarray(dmps.duration, dtype=float)
+        self.scalar_channels = tuple(dmps.scalar_channels)
+        self._check()
+
+    def _check(self):
+        db, dm = self.database, self.dmps
+        n = len(self.labels)
+        if db.n_demos != n or dm.n_demos != n:
+            raise ModelFileError(f"the database has {db.n_demos} demos and the DMPs {dm.n_demos}, the labels {n}")
+        if db.n_arms != len(self.task.leaders):
+            raise ModelFileError(f"the database holds {db.n_arms} leader arms, the task names {len(self.task.leaders)}")
+        if tuple(dm.arms) != tuple(self.task.followers):
+            raise ModelFileError(f"the DMPs drive arms {dm.arms}, the task names {self.task.followers}")
+        if not np.allclose(db.demo_durations, dm.duration, rtol=1e-9, atol=1e-9):
+            raise ModelFileError("the database's and the DMPs' demonstration durations differ")
+        if not (self.sample_period > 0 and np.isfinite(self.sample_period)):
+            raise ModelFileError(f"sample period {self.sample_period!r} is not a positive number")
+
+    def __repr__(self):
+        return (
+            f"Model({len(self.labels)} demos, {self.database.n_samples} leader samples, "
+            f"{self.database.n_levels} levels, leaders={','.join(self.task.leaders)}, "
+            f"followers={','.join(self.task.followers)})"
+        )
+
+    @property
+    def follower_columns(self):
+        """Columns of the follower commands, ``arm.channel``: each arm's pose, then the scalar channels."""
+        from .io import follower_output_columns
+
+        per_arm = {a: [c.split(".", 1)[1] for c in self.scalar_channels if c.split(".", 1)[0] == a]
+                   for a in self.task.followers}  # fmt: skip
+        return follower_output_columns(self.task.followers, per_arm)[1:-4]
+
+    def follower(self, settings=None, recognition=None, **changes):
+        """A new online follower controller for this model.
+
+        Parameters
+        ----------
+        settings : FollowerSettings, optional
+            Default: the model's.
+        recognition : RecognitionSettings, optional
+            Default: the model's.
+        **changes
+            Individual follower or recognition settings to change, e.g.
+            ``feedforward=False`` or ``unknown_distance=0.03``.
+
+        Returns
+        -------
+        Follower
+        """
+        s = self.settings
+        if changes:
+            s = s.replace(**changes)
+            settings = s.follower if settings is None else settings
+            recognition = s.recognition if recognition is None else recognition
+        return Follower(self, settings=settings, recognition=recognition)
+
+    # -- persistence --------------------------------------------------------------------------
+    def to_arrays(self):
+        """All of the model as named plain arrays (what :meth:`save` writes)."""
+        header = {
+            "leaders": list(self.task.leaders),
+            "followers": list(self.task.followers),
+            "labels": list(self.labels),
+            "sample_period": self.sample_period,
+        }
+        arrays = {
+            "model.format": np.array(MODEL_FORMAT),
+            "model.format_version": np.array(FORMAT_VERSION, dtype=np.int64),
+            "model.coarm_version": np.array(__version__),
+            "model.header": np.array(json.dumps(header, sort_keys=True)),
+            "model.settings": np.array(self.settings.to_json()),
+        }
+        arrays.update(self.database.to_arrays())
+        arrays.update(self.dmps.to_arrays())
+        return arrays
+
+    def save(self, path):
+        """Write the model to ``path`` (``.npz``), atomically and reproducibly."""
+        write_npz(path, self.to_arrays())
+
+    @classmethod
+    def from_arrays(cls, arrays, source="model"):
+        """Rebuild a model from :meth:`to_arrays` output, checking everything.
+
+        Raises
+        ------
+        ModelFileError
+        """
+
+        def text(key):
+            if key not in arrays:
+                raise ModelFileError(f"{source}: not a coarm model (no {key!r} entry)")
+            value = arrays[key]
+            if value.dtype.kind != "U" or value.shape != ():
+                raise ModelFileError(f"{source}: entry {key!r} must be a text scalar")
+            return str(value)
+
+        if text("model.format") != MODEL_FORMAT:
+            raise ModelFileError(f"{source}: not a coarm model (format {text('model.format')!r})")
+        version = arrays.get("model.format_version")
+        if version is None or version.shape != () or version.dtype.kind not in "iu":
+            raise ModelFileError(f"{source}: model format version missing or not an integer")
+        if int(version) != FORMAT_VERSION:
+            raise ModelFileError(
+                f"{source}: model format version {int(version)}; this coarm reads version {FORMAT_VERSION}"
+                " (fit the model again with this coarm)"
+            )
+        try:
+            header = json.loads(text("model.header"))
+            settings = Settings.from_dict(json.loads(text("model.settings")))
+            task = Task(tuple(header["leaders"]), tuple(header["followers"]))
+            labels = [str(x) for x in header["labels"]]
+            period = float(header["sample_period"])
+        except ModelFileError:
+            raise
+        except (ValueError, KeyError, TypeError, SettingsError) as e:
+            raise ModelFileError(f"{source}: damaged model header or settings ({e})") from None
+        try:
+            database = HierarchicalDatabase.from_arrays(arrays)
+            dmps = FollowerDMPs.from_arrays(arrays)
+            return cls(task, labels, period, database, dmps, settings)
+        except ModelFileError as e:
+            raise ModelFileError(f"{source}: {e}") from None
+
+    @classmethod
+    def load(cls, path):
+        """Read a model file written by :meth:`save` (never unpickles anything).
+
+        Raises
+        ------
+        ModelFileError
+        """
+        return cls.from_arrays(read_npz(path), source=str(path))
+
+    # -- description --------------------------------------------------------------------------
+    def describe(self):
+        """A plain-text description: task, demonstrations, tree shape per level, settings."""
+        db = self.database
+        lines = [
+            f"coarm model ({MODEL_FORMAT} v{FORMAT_VERSION})",
+            f"  leaders: {', '.join(self.task.leaders)}",
+            f"  followers: {', '.join(self.task.followers)}"
+            + (f" (scalar channels: {', '.join(self.scalar_channels)})" if self.scalar_channels else ""),
+            f"  demonstrations: {len(self.labels)}, sample period {self.sample_period * 1000:.3g} ms",
+        ]
+        for label, tau in zip(self.labels, self.durations):
+            lines.append(f"    {label}: {tau:.3f} s")
+        lines.append(db.summary())
+        lines.append("  settings:")
+        for section, values in self.settings.to_dict().items():
+            lines.append(f"    {section}: " + ", ".join(f"{k}={v}" for k, v in sorted(values.items())))
+        return "\n".join(lines)
+
+
+def fit(demos, settings=None):
+    """Learn a model from demonstrations: the leader database and the follower DMPs.
+
+    Parameters
+    ----------
+    demos : DemonstrationSet
+    settings : Settings, optional
+
+    Returns
+    -------
+    Model
+    """
+    settings = Settings() if settings is None else settings
+    database = database_from_demonstrations(demos, settings.database)
+    dmps = fit_follower_dmps(demos, settings.dmp)
+    return Model(demos.task, demos.labels, demos.sample_period, database, dmps, settings)
+
+
+def load(path):
+    """Read a model file (see :meth:`Model.load`)."""
+    return Model.load(path)
