@@ -56,7 +56,7 @@ def considered_nodes(db, kept_above, level, first_level):
 def decision_values(search, window, nodes, level):
     """Brute-force max-marginals of the considered nodes and the values that decide keeping."""
     emit = search._emissions(window, nodes)
-    sub = search._zeta[nodes][:, nodes].tocoo()
+    sub = search._zeta()[nodes][:, nodes].tocoo()
     marginal, last, best, _ = _bruteforce_level(emit, (sub.row, sub.col, sub.data), search._z0)
     boundaries = [best - search.margins[level - 1] - SLACK * (1.0 + abs(best))]
     cap = search.settings.max_kept

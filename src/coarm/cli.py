@@ -33,19 +33,221 @@ def _placeholder(name, help, issue, add_arguments):
     COMMANDS[name] = (f"{help} (not built yet: issue #{issue})", add_arguments, _not_built(issue))
 
 
+# -- settings as options ------------------------------------------------------------------------
+
+
+def _settings_sections():
+    from .model import _SECTIONS
+
+    return _SECTIONS
+
+
+def _setting_flags(sections):
+    """``{(section, name): flag}``; a name in several sections is prefixed by its section."""
+    import dataclasses
+
+    owners = {}
+    for section, kind in _settings_sections().items():
+        for f in dataclasses.fields(kind):
+            owners.setdefault(f.name, []).append(section)
+    flags = {}
+    for section in sections:
+        for f in dataclasses.fields(_settings_sections()[section]):
+            name = f.name if len(owners[f.name]) == 1 else f"{section}_{f.name}"
+            flags[(section, f.name)] = "--" + name.replace("_", "-")
+    return flags
+
+
+def _add_settings(p, sections, title):
+    """One option per setting of the given sections, with unit and default in its help."""
+    import dataclasses
+
+    group = p.add_argument_group(title)
+    kinds = _settings_sections()
+    for (section, name), flag in _setting_flags(sections).items():
+        f = next(x for x in dataclasses.fields(kinds[section]) if x.name == name)
+        meta = f.metadata
+        unit = f" [{meta['unit']}]" if meta.get("unit") else ""
+        text = f"{meta.get('help', '')}{unit} (default {f.default})"
+        dest = f"setting__{section}__{name}"
+        if isinstance(f.default, bool):
+            group.add_argument(flag, dest=dest, type=_boolean, metavar="yes|no", help=text)
+        elif isinstance(f.default, int):
+            group.add_argument(flag, dest=dest, type=int, metavar="N", help=text)
+        elif isinstance(f.default, float):
+            group.add_argument(flag, dest=dest, type=float, metavar="X", help=text)
+        else:
+            group.add_argument(flag, dest=dest, choices=meta.get("choices"), help=text)
+
+
+def _boolean(text):
+    value = text.strip().lower()
+    if value in ("yes", "true", "on", "1"):
+        return True
+    if value in ("no", "false", "off", "0"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected yes or no, got {text!r}")
+
+
+def _settings_from(args, base=None):
+    """The settings with every option the user gave applied."""
+    from .model import Settings
+
+    changes = {}
+    for key, value in vars(args).items():
+        if key.startswith("setting__") and value is not None:
+            _, section, name = key.split("__", 2)
+            changes[f"{section}__{name}"] = value
+    base = Settings() if base is None else base
+    return base.replace(**changes) if changes else base
+
+
+def _say(command, text):
+    print(f"coarm {command}: {text}", file=sys.stderr, flush=True)
+
+
+# -- coarm fit ------------------------------------------------------------------------------------
+
+
 def _fit_args(p):
-    p.add_argument("demos", help="demonstrations: CSV file, rosbag2 bag or JIGSAWS task folder")
+    from .io import READERS
+
+    p.add_argument("demos", help="demonstrations: a CSV file, a rosbag2 bag (or folder of bags), a JIGSAWS task "
+                   "folder or trial file, or the peeling .mat file")  # fmt: skip
     p.add_argument("-o", "--output", required=True, help="model file to write (.npz)")
+    p.add_argument("--format", default="auto", choices=["auto", *sorted(READERS)],
+                   help="input format (default: from the path)")  # fmt: skip
+    p.add_argument("--leader", help="leader arm(s), comma-separated (default: leader; JIGSAWS: psm_right)")
+    p.add_argument("--follower", help="follower arm(s), comma-separated (default: follower; JIGSAWS: psm_left)")
+    p.add_argument("--topics", help="rosbag2: ARM=/topic,ARM.CHANNEL=/topic[:joint],... (default: by name)")
+    p.add_argument("--rate", type=float, help="JIGSAWS / peeling sample rate, Hz (defaults 30 / 100)")
+    p.add_argument("--exclude-users", help="JIGSAWS: users left out, e.g. B,C")
+    _add_settings(p, ("database", "recognition", "dmp", "follower"), "model settings")
+
+
+def _task_from(args, default=None):
+    from .demonstrations import Task
+
+    if args.leader is None and args.follower is None:
+        return default
+    base = default if default is not None else Task()
+    return Task(args.leader or base.leaders, args.follower or base.followers)
+
+
+def _read_demos(args):
+    from .io import read_demonstrations
+
+    options = {"topics": args.topics, "rate": args.rate}
+    if args.exclude_users:
+        options["exclude_users"] = [u.strip() for u in args.exclude_users.split(",") if u.strip()]
+    return read_demonstrations(args.demos, task=_task_from(args), format=args.format, **options)
+
+
+def _fit_run(args):
+    import time
+
+    from .model import fit
+
+    settings = _settings_from(args)
+    start = time.perf_counter()
+    demos = _read_demos(args)
+    _say("fit", f"{len(demos)} demonstrations, {demos.n_samples} samples ({time.perf_counter() - start:.1f} s)")
+    model = fit(demos, settings)
+    model.save(args.output)
+    db = model.database
+    _say("fit", f"wrote {args.output}: {db.n_levels} levels, {len(db.level_nodes(-1))} last-level nodes "
+         f"({time.perf_counter() - start:.1f} s)")  # fmt: skip
+    return 0
+
+
+COMMANDS["fit"] = ("learn a model from demonstrations", _fit_args, _fit_run)
+
+
+# -- coarm follow ---------------------------------------------------------------------------------
 
 
 def _follow_args(p):
     p.add_argument("model", help="model file from coarm fit")
-    p.add_argument("leader", help="leader stream CSV: t and every leader arm's pose columns")
-    p.add_argument("-o", "--output", required=True, help="follower commands CSV to write")
+    p.add_argument("leader", help="leader stream: a CSV with t and every leader arm's pose columns, or a rosbag2 bag")
+    p.add_argument("-o", "--output", required=True,
+                   help="follower commands: a .csv file, or a rosbag2 bag folder for any other name")  # fmt: skip
+    p.add_argument("--format", default="auto", choices=["auto", "csv", "rosbag2"], help="leader stream format")
+    p.add_argument("--topics", help="rosbag2: ARM=/topic,... for the leader arms in and the follower arms out")
+    _add_settings(p, ("recognition", "follower"), "run-time settings (default: the model's)")
+
+
+def _follow_run(args):
+    import time
+
+    import numpy as np
+
+    from .follower import FOLLOWER_STATUS
+    from .io import follower_output_columns, read_leader_stream, write_follower_output_csv
+    from .model import load
+
+    model = load(args.model)
+    settings = _settings_from(args, model.settings)
+    stream = read_leader_stream(args.leader, model.task.leaders, format=args.format, topics=args.topics)
+    follower = model.follower(settings=settings.follower, recognition=settings.recognition)
+    k = len(stream.t)
+    start = time.perf_counter()
+
+    def progress(done, total):
+        if time.perf_counter() - start > 2.0 and done % 50000 == 0:
+            _say("follow", f"{done}/{total} ticks")
+
+    run = follower.run(stream.t, stream.states, progress=progress)
+    elapsed = time.perf_counter() - start
+    per_arm = {a: [c.split(".", 1)[1] for c in model.scalar_channels if c.split(".", 1)[0] == a]
+               for a in model.task.followers}  # fmt: skip
+    columns = follower_output_columns(model.task.followers, per_arm)
+    numbers = np.concatenate(
+        [run.t[:, None], run.states, run.scalars, run.phase[:, None], run.leader_phase[:, None], run.nu[:, None]],
+        axis=1,
+    )
+    labels = [model.labels[j] for j in run.demo]
+    if str(args.output).lower().endswith(".csv"):
+        write_follower_output_csv(args.output, columns, numbers, labels)
+    else:
+        from .io.rosbag2 import topic_map, write_follower_output_bag
+
+        write_follower_output_bag(args.output, columns, numbers, labels,
+                                  topics=topic_map(args.topics) if args.topics else None,
+                                  time_origin_ns=getattr(stream, "time_origin_ns", 0))  # fmt: skip
+    span = float(stream.t[-1] - stream.t[0]) if k > 1 else 0.0
+    held = {FOLLOWER_STATUS[i]: int(np.sum(run.status == i)) for i in range(len(FOLLOWER_STATUS))}
+    missing = int(np.sum(~np.isfinite(stream.states).all(axis=1)))
+    notes = [f"{k} ticks in {elapsed:.2f} s ({span / elapsed if elapsed > 0 else float('inf'):.0f}x real time)"]
+    if run.backward_ticks:
+        notes.append(f"{run.backward_ticks} ticks ignored: time did not increase")
+    if missing:
+        notes.append(f"{missing} missing leader samples")
+    holding = {name: n for name, n in held.items() if name.startswith("holding") and n}
+    if holding:
+        notes.append("held " + ", ".join(f"{n} ticks {name[8:]}" for name, n in holding.items()))
+    _say("follow", f"wrote {args.output}: " + "; ".join(notes))
+    return 0
+
+
+COMMANDS["follow"] = ("run the follower controller on a leader stream, tick by tick", _follow_args, _follow_run)
+
+
+# -- coarm inspect --------------------------------------------------------------------------------
 
 
 def _inspect_args(p):
     p.add_argument("model", help="model file from coarm fit")
+
+
+def _inspect_run(args):
+    from .model import load
+
+    print(load(args.model).describe())
+    return 0
+
+
+COMMANDS["inspect"] = ("describe a model file: task, demonstrations, tree levels, settings", _inspect_args,
+                       _inspect_run)  # fmt: skip
 
 
 def _demo_args(p):
@@ -56,18 +258,17 @@ def _json_args(p):
     p.add_argument("--json", metavar="PATH", help="also write the results as JSON")
 
 
-_placeholder("fit", "learn a model from demonstrations", 3, _fit_args)
-_placeholder("follow", "run the follower controller on a leader stream", 6, _follow_args)
-_placeholder("inspect", "describe a model file", 3, _inspect_args)
 _placeholder("demo", "the whole story on built-in data: demos, fit, run, plots, report", 6, _demo_args)
 _placeholder("evaluate", "scenario metrics, ablations and baselines", 6, _json_args)
 _placeholder("bench", "latency and build-time benchmarks", 4, _json_args)
 
 
-def _scenario_args(p):
-    from .scenarios import SCENARIOS
+#: Built-in tasks (coarm.scenarios.SCENARIOS; named here so that building the parser imports nothing heavy).
+SCENARIO_NAMES = ("endoscope", "peg-transfer")
 
-    p.add_argument("name", choices=sorted(SCENARIOS), help="built-in task")
+
+def _scenario_args(p):
+    p.add_argument("name", choices=SCENARIO_NAMES, help="built-in task")
     p.add_argument("-o", "--output", required=True, help="folder to write (created if missing)")
     p.add_argument("--seed", type=int, default=0, help="seed of the demonstrations and executions (default 0)")
     p.add_argument("--rate", type=float, default=125.0, help="demonstration sample rate, Hz (default 125)")

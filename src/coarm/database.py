@@ -28,7 +28,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse
 
 from ._settings import SettingsBase, setting
 from .errors import InputError, ModelFileError
@@ -413,6 +412,8 @@ class HierarchicalDatabase:
         scipy.sparse.csr_matrix, shape (N, N)
         """
         data = self.transition_counts if counts else self.transition_probability
+        import scipy.sparse
+
         return scipy.sparse.csr_matrix(
             (data.copy(), self.transition_indices.copy(), self.transition_indptr.copy()),
             shape=(self.n_nodes, self.n_nodes),
@@ -436,6 +437,8 @@ class HierarchicalDatabase:
         ids = self.level_nodes(level)
         lo, hi = self.transition_indptr[ids.start], self.transition_indptr[ids.stop]
         data = (self.transition_counts if counts else self.transition_probability)[lo:hi]
+        import scipy.sparse
+
         return scipy.sparse.csr_matrix(
             (
                 data.copy(),

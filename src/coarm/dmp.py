@@ -80,8 +80,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
-import scipy.sparse
 
 from ._settings import SettingsBase, setting
 from .compiled import BACKENDS, jit, resolve_backend
@@ -225,6 +223,8 @@ def basis_features(progress, n_basis, width):
         Rows sum to 1; only the window of :func:`basis_window` is filled,
         exactly as the online integrator evaluates it.
     """
+    import scipy.sparse  # fit time only: the control path never needs scipy
+
     # past the end (progress > 1) the last basis function carries on alone
     progress = np.minimum(np.asarray(progress, dtype=float), 1.0)
     n = len(progress)
@@ -313,6 +313,9 @@ def fit_dmp(t, values, quaternions, settings=None):
         ``rate`` (n, D + 3A): demonstrated velocities (units/s and rad/s);
         ``width`` (float): ``h``; ``elapsed`` (n,): ``t - t[0]``.
     """
+    import scipy.linalg  # fit time only: the control path never needs scipy
+    import scipy.sparse
+
     settings = DMPSettings() if settings is None else settings
     t = np.asarray(t, dtype=float)
     values = np.asarray(values, dtype=float).reshape(len(t), -1)

@@ -216,31 +216,63 @@ def quaternion_to_ros(wxyz):
     return np.concatenate([wxyz[..., 1:], wxyz[..., :1]], axis=-1)
 
 
-def quaternion_from_matrix(matrix):
+def quaternion_from_matrix(matrix, orthonormalize=True):
     """Unit quaternions from rotation matrices.
 
     Matrices that are only nearly orthonormal (recorded kinematics often are)
-    are projected onto the closest rotation (SVD) first.
+    are projected onto the closest rotation (SVD) first; those already
+    orthonormal to 1e-9 are taken as they are. The conversion is Shepperd's:
+    from whichever of ``w, x, y, z`` is largest, so it is accurate for every
+    rotation.
 
     Parameters
     ----------
     matrix : array-like, shape (..., 3, 3)
+    orthonormalize : bool
+        Project onto the closest rotation where needed.
 
     Returns
     -------
     q : ndarray, shape (..., 4)
         ``[w, x, y, z]`` with ``w >= 0``.
     """
-    from scipy.spatial.transform import Rotation
-
     m = np.asarray(matrix, dtype=float)
-    flat = m.reshape(-1, 3, 3)
-    u, _, vt = np.linalg.svd(flat)
-    det = np.linalg.det(u @ vt)
-    u[:, :, -1] *= det[:, None]
-    rot = u @ vt
-    q = quaternion_from_ros(Rotation.from_matrix(rot).as_quat())
-    q = np.where((q[:, :1] < 0.0), -q, q)
+    r = m.reshape(-1, 3, 3).copy()
+    if orthonormalize and len(r):
+        off = np.abs(np.einsum("nji,njk->nik", r, r) - np.eye(3)).max(axis=(1, 2)) > 1e-9
+        off |= np.linalg.det(r) <= 0.0
+        if off.any():
+            u, _, vt = np.linalg.svd(r[off])
+            det = np.linalg.det(u @ vt)
+            u[:, :, -1] *= det[:, None]
+            r[off] = u @ vt
+    trace = r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2]
+    # 4 w^2 = 1 + trace, 4 x^2 = 1 + 2 r00 - trace, ...: use the largest for the divisions
+    squares = np.stack(
+        [1.0 + trace, 1.0 + 2.0 * r[:, 0, 0] - trace, 1.0 + 2.0 * r[:, 1, 1] - trace, 1.0 + 2.0 * r[:, 2, 2] - trace],
+        axis=1,
+    )
+    k = np.argmax(squares, axis=1)
+    big = 0.5 * np.sqrt(np.maximum(squares[np.arange(len(r)), k], 1e-300))
+    q = np.empty((len(r), 4))
+    sx = r[:, 2, 1] - r[:, 1, 2]
+    sy = r[:, 0, 2] - r[:, 2, 0]
+    sz = r[:, 1, 0] - r[:, 0, 1]
+    pxy = r[:, 0, 1] + r[:, 1, 0]
+    pxz = r[:, 0, 2] + r[:, 2, 0]
+    pyz = r[:, 1, 2] + r[:, 2, 1]
+    f = 0.25 / big
+    cases = [
+        (k == 0, (big, sx * f, sy * f, sz * f)),
+        (k == 1, (sx * f, big, pxy * f, pxz * f)),
+        (k == 2, (sy * f, pxy * f, big, pyz * f)),
+        (k == 3, (sz * f, pxz * f, pyz * f, big)),
+    ]
+    for sel, parts in cases:
+        for c in range(4):
+            q[sel, c] = parts[c][sel]
+    q = normalize_quaternions(q)
+    q = np.where(q[:, :1] < 0.0, -q, q)
     return q.reshape(m.shape[:-2] + (4,))
 
 

@@ -54,7 +54,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse
 
 from ._settings import SettingsBase, setting
 from .compiled import BACKENDS, jit, resolve_backend
@@ -242,16 +241,16 @@ class HierarchicalSearch:
             self._z0 = 0.0
             zeta = prob.astype(np.float64)
         n = db.n_nodes
-        out = scipy.sparse.csr_matrix((zeta, db.transition_indices, db.transition_indptr), shape=(n, n))
-        self._zeta = out
-        inc = out.T.tocsr()
-        inc.sort_indices()
-        self._out_ptr = np.ascontiguousarray(out.indptr, dtype=np.int64)
-        self._out_idx = np.ascontiguousarray(out.indices, dtype=np.int64)
-        self._out_z = np.ascontiguousarray(out.data, dtype=np.float64)
-        self._in_ptr = np.ascontiguousarray(inc.indptr, dtype=np.int64)
-        self._in_idx = np.ascontiguousarray(inc.indices, dtype=np.int64)
-        self._in_z = np.ascontiguousarray(inc.data, dtype=np.float64)
+        self._out_ptr = np.ascontiguousarray(db.transition_indptr, dtype=np.int64)
+        self._out_idx = np.ascontiguousarray(db.transition_indices, dtype=np.int64)
+        self._out_z = np.ascontiguousarray(zeta, dtype=np.float64)
+        # the incoming edges (the transposed CSR), by column then row, without scipy on the load path
+        rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(self._out_ptr))
+        order = np.lexsort((rows, self._out_idx))
+        self._in_ptr = np.concatenate([[0], np.cumsum(np.bincount(self._out_idx, minlength=n))]).astype(np.int64)
+        self._in_idx = np.ascontiguousarray(rows[order])
+        self._in_z = np.ascontiguousarray(self._out_z[order])
+        self._zeta_matrix = None
 
         self.margins = level_margins(db, s)
         self._offsets = np.ascontiguousarray(db.level_offsets, dtype=np.int64)
@@ -366,6 +365,15 @@ class HierarchicalSearch:
         return score
 
     # -- NumPy references ----------------------------------------------------------------------
+    def _zeta(self):
+        """The transition scores as a scipy CSR matrix (for the NumPy references only)."""
+        if self._zeta_matrix is None:
+            import scipy.sparse
+
+            n = self.database.n_nodes
+            self._zeta_matrix = scipy.sparse.csr_matrix((self._out_z, self._out_idx, self._out_ptr), shape=(n, n))
+        return self._zeta_matrix
+
     def _emissions(self, window, nodes):
         """``-K_d d(y_i, mean(v))`` for every window sample and node: shape (w, n)."""
         x = window[:, None, :].reshape(len(window), 1, self._n_arms, POSE_SIZE)
@@ -381,7 +389,7 @@ class HierarchicalSearch:
         kept_levels = [np.zeros(0, np.int64)] * (self.first_level - 1)
         for level in range(self.first_level, db.n_levels + 1):
             emit = self._emissions(window, nodes)
-            sub = self._zeta[nodes][:, nodes].tocoo()
+            sub = self._zeta()[nodes][:, nodes].tocoo()
             edges = (sub.row.astype(np.int64), sub.col.astype(np.int64), sub.data)
             if bruteforce:
                 marg, last, best, seq = _bruteforce_level(emit, edges, self._z0)
@@ -876,7 +884,7 @@ def leader_runs(database, tolerance):
         & (db.sample_demo[1:] == db.sample_demo[:-1])
         & (db.sample_original[1:] == db.sample_original[:-1] + 1)
     )
-    starts = _run_starts(state, joinable, db.n_arms, db.position_weight, db.orientation_weight, tolerance)
+    starts = _run_starts(state, joinable, db, tolerance)
     first = np.flatnonzero(starts)
     # the demonstrated leader's speed at each sample (pose distance per second, central differences)
     original = np.empty((m, state.shape[1]))
@@ -922,32 +930,31 @@ def _distances_pairwise(a, b, database):
     return np.sum(database.position_weight * dp + database.orientation_weight * 2.0 * np.arccos(dot), axis=-1)
 
 
-def _run_starts_py(state, joinable, n_arms, wp, wq, tolerance):
-    """Mark run starts: a sample starts a run unless joinable and within tolerance of the run's start."""
-    m = state.shape[0]
-    starts = np.ones(m, np.bool_)
-    r = 0
-    for s in range(1, m):
-        if joinable[s]:
-            d = 0.0
-            for a in range(n_arms):
-                o = 7 * a
-                dx = state[s, o] - state[r, o]
-                dy = state[s, o + 1] - state[r, o + 1]
-                dz = state[s, o + 2] - state[r, o + 2]
-                dot = abs(
-                    state[s, o + 3] * state[r, o + 3] + state[s, o + 4] * state[r, o + 4]
-                    + state[s, o + 5] * state[r, o + 5] + state[s, o + 6] * state[r, o + 6]
-                )  # fmt: skip
-                d += wp * math.sqrt(dx * dx + dy * dy + dz * dz) + wq * 2.0 * math.acos(min(dot, 1.0))
-            if d <= tolerance:
-                starts[s] = False
-                continue
-        r = s
+def _run_starts(state, joinable, database, tolerance):
+    """Mark run starts: a run goes on while samples are joinable and its path stays within ``tolerance``.
+
+    The path length from the run's first sample bounds the distance to it, so
+    every sample of a run is within ``tolerance`` of the first (a run may end a
+    little earlier than the distance alone would allow, which only costs
+    compression).
+    """
+    m = len(state)
+    steps = np.zeros(m)
+    steps[1:] = np.where(joinable[1:], _distances_pairwise(state[1:], state[:-1], database), np.inf)
+    path = np.cumsum(np.where(np.isfinite(steps), steps, 0.0))
+    breaks = np.concatenate([np.flatnonzero(~np.isfinite(steps)), [m]])
+    starts = np.zeros(m, bool)
+    starts[0] = True
+    starts[breaks[:-1]] = True
+    segment_end = breaks[np.searchsorted(breaks, np.arange(m), side="right")]
+    s = 0
+    while s < m:  # one step per run, not per sample
+        end = min(int(np.searchsorted(path, path[s] + tolerance, side="right")), int(segment_end[s]))
+        end = max(end, s + 1)
+        if end < m:
+            starts[end] = True
+        s = end
     return starts
-
-
-_run_starts = jit(_run_starts_py) or _run_starts_py
 
 
 def _track_reference(
@@ -1019,7 +1026,7 @@ def _track_reference(
     if np.isfinite(top):
         out_v -= top
     np.maximum(out_v, 2.0 * jump, out=out_v)  # lost tracks wait at twice the jump cost below the best
-    _summarize_py(out_v, out_near, current, summary)
+    _summarize(out_v, out_near, current, summary)
 
 
 def _distances(states, y, n_arms, wp, wq):
@@ -1079,7 +1086,17 @@ def _track_kernel(
     for k in range(n_kept):  # pass 1: every demo's best distance
         v = kept[k]
         for r in range(run_start[v], run_stop[v]):
-            ds = _pose_distance_row(run_state, r, y, n_arms, wp, wq)
+            ds = 0.0
+            for a in range(n_arms):
+                o = POSE_SIZE * a
+                dx = run_state[r, o] - y[o]
+                dy = run_state[r, o + 1] - y[o + 1]
+                dz = run_state[r, o + 2] - y[o + 2]
+                dot = abs(
+                    run_state[r, o + 3] * y[o + 3] + run_state[r, o + 4] * y[o + 4]
+                    + run_state[r, o + 5] * y[o + 5] + run_state[r, o + 6] * y[o + 6]
+                )  # fmt: skip
+                ds += wp * math.sqrt(dx * dx + dy * dy + dz * dz) + wq * 2.0 * math.acos(min(dot, 1.0))
             run_dist[r] = ds
             d = run_demo[r]
             if ds < out_near[d]:
@@ -1125,54 +1142,38 @@ def _track_kernel(
             out_var[d] = np.inf
         if out_v[d] > top:
             top = out_v[d]
+    best = current
+    nearest = np.inf
     for d in range(n_demos):
         if top > -np.inf:
             out_v[d] -= top
         if out_v[d] < 2.0 * jump:
             out_v[d] = 2.0 * jump
-    _summarize(out_v, out_near, current, summary)
-
-
-def _summarize_py(v, near, current, summary):
-    """``summary = [best track (ties keep current), runner-up (-1 if none), nearest distance]``."""
-    best = current
-    for d in range(v.shape[0]):
-        if v[d] > v[best]:
+        if out_v[d] > out_v[best]:
             best = d
+        if out_near[d] < nearest:
+            nearest = out_near[d]
     runner = -1
-    nearest = np.inf
-    for d in range(v.shape[0]):
-        if d != best and (runner < 0 or v[d] > v[runner]):
+    for d in range(n_demos):
+        if d != best and (runner < 0 or out_v[d] > out_v[runner]):
             runner = d
-        if near[d] < nearest:
-            nearest = near[d]
     summary[0] = best
     summary[1] = runner
     summary[2] = nearest
 
 
-_summarize = jit(_summarize_py) or _summarize_py
+def _summarize(v, near, current, summary):
+    """``summary = [best track (ties keep current), runner-up (-1 if none), nearest distance]``."""
+    best = current
+    for d in range(len(v)):
+        if v[d] > v[best]:
+            best = d
+    others = [d for d in range(len(v)) if d != best]
+    summary[0] = best
+    summary[1] = max(others, key=lambda d: (v[d], -d)) if others else -1
+    summary[2] = float(np.min(near)) if len(near) else np.inf
 
 
-def _pose_distance_row_py(states, s, y, n_arms, wp, wq):
-    """Pose distance between row ``s`` of ``states`` and ``y`` (scalar loops, for the kernels)."""
-    d = 0.0
-    for a in range(n_arms):
-        o = POSE_SIZE * a
-        dx = states[s, o] - y[o]
-        dy = states[s, o + 1] - y[o + 1]
-        dz = states[s, o + 2] - y[o + 2]
-        dot = abs(
-            states[s, o + 3] * y[o + 3] + states[s, o + 4] * y[o + 4] + states[s, o + 5] * y[o + 5]
-            + states[s, o + 6] * y[o + 6]
-        )  # fmt: skip
-        if dot > 1.0:
-            dot = 1.0
-        d += wp * math.sqrt(dx * dx + dy * dy + dz * dz) + wq * 2.0 * math.acos(dot)
-    return d
-
-
-_pose_distance_row = jit(_pose_distance_row_py) or _pose_distance_row_py
 _TRACK_KERNEL = jit(_track_kernel)
 
 class TempoRegression:
