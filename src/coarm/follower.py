@@ -188,6 +188,14 @@ class FollowRun:
         Ticks at which the recognizer produced a new answer.
     distance : ndarray, shape (k,)
         The recognizer's confidence distance (metres-equivalent).
+    node : ndarray of int, shape (k,)
+        Last node of the recognizer's leader sequence (a last-level node of the
+        database; -1 before the first recognition).
+    leader_time : ndarray, shape (k,)
+        ``t~``: seconds into the recognized demonstration ``recognized_demo``.
+    recognized_demo : ndarray of int, shape (k,)
+        The recognizer's demonstration (``demo`` is the one the DMPs replay; they
+        differ only until a switch is made).
     tick_seconds : ndarray, shape (k,)
         Wall-clock time each :meth:`Follower.step_into` took.
     backward_ticks : int
@@ -208,6 +216,9 @@ class FollowRun:
     status: np.ndarray
     recognized: np.ndarray
     distance: np.ndarray
+    node: np.ndarray
+    leader_time: np.ndarray
+    recognized_demo: np.ndarray
     tick_seconds: np.ndarray
     backward_ticks: int
     labels: tuple
@@ -496,6 +507,9 @@ class Follower:
             "status": np.empty(k, np.int8),
             "recognized": np.empty(k, bool),
             "distance": np.empty(k),
+            "node": np.empty(k, np.int64),
+            "leader_time": np.empty(k),
+            "recognized_demo": np.empty(k, np.int64),
             "tick_seconds": np.empty(k),
         }
         self.reset()
@@ -516,6 +530,9 @@ class Follower:
             out["status"][i] = self._status
             out["recognized"][i] = rec.updated
             out["distance"][i] = rec.distance if rec.status != WAITING else np.nan
+            out["node"][i] = rec.sequence[-1]
+            out["leader_time"][i] = rec.time
+            out["recognized_demo"][i] = rec.demo
             if progress is not None and (i + 1) % 5000 == 0:
                 progress(i + 1, k)
         return FollowRun(t=t, backward_ticks=self.backward_ticks, labels=self.labels, **out)
