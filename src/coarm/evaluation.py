@@ -262,8 +262,12 @@ def _windows(model, execution):
     return np.array(windows), np.array(ticks, dtype=np.int64)
 
 
-def _score_recognition(demos, execution, ticks, demo, phase, seconds):
-    valid = execution.t[ticks] - execution.t[0] >= 0.5
+def _score_recognition(demos, execution, ticks, demo, phase, seconds, switch_exclusion=2.5):
+    t = execution.t[ticks]
+    valid = t - execution.t[0] >= 0.5
+    if execution.switching.any():
+        t_switch = float(execution.t[np.argmax(execution.switching)])
+        valid &= ~((t >= t_switch) & (t < t_switch + switch_exclusion))
     distinct = distinct_mask(demos, execution)[ticks] & valid
     observable = observable_mask(demos, execution)[ticks] & valid
     correct = demo == execution.demo[ticks]
@@ -464,3 +468,97 @@ def recognition_baselines(model, demos, executions, include_hmm=True, max_window
                 phase[k] = t_demo / model.durations[j]
             out.setdefault(method, {})[name] = _score_recognition(demos, execution, wticks[sel], demo, phase, seconds)
     return out
+
+
+# -- the built-in evaluation (coarm evaluate) -----------------------------------------------------
+
+
+def _fmt(value, digits=2):
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def suite_table(results):
+    """The follower metrics of :func:`evaluate_suite` as a Markdown table (one row per execution and variant)."""
+    lines = [
+        "| execution | variant | demo correct | phase err med / p95 | position err med / p95 (mm) | "
+        "orientation err med (deg) | ahead max | pause speed max (mm/s) | largest step (mm / deg) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    executions = next(iter(results.values())).keys()
+    for name in executions:
+        for variant, per in results.items():
+            m = per[name]
+            pe, pos = m["leader_phase_error"], m["position_error_mm"]
+            lines.append(
+                f"| {name} | {variant} | {_fmt(m['recognition_accuracy'], 3)} | "
+                f"{_fmt(pe['median'], 4)} / {_fmt(pe['p95'], 4)} | {_fmt(pos['median'])} / {_fmt(pos['p95'])} | "
+                f"{_fmt(m['orientation_error_deg']['median'])} | {_fmt(m['overtake_max'], 4)} | "
+                f"{_fmt(m['pause_speed_mm_s']['max'])} | {_fmt(m['step_max_mm'])} / {_fmt(m['step_max_deg'])} |"
+            )
+    return "\n".join(lines)
+
+
+def baselines_table(baselines):
+    """:func:`recognition_baselines` as a Markdown table (one row per method, over all executions)."""
+    lines = [
+        "| recognizer | demo correct (distinct) | demo correct (all ticks) | phase err med / p95 "
+        "| latency med / p99 (us) |",
+        "|---|---|---|---|---|",
+    ]
+    for method, per in baselines.items():
+        acc = [m["accuracy"] for m in per.values() if m["accuracy"] is not None]
+        acc_all = [m["accuracy_all"] for m in per.values() if m["accuracy_all"] is not None]
+        med = [m["phase_error"]["median"] for m in per.values() if m["phase_error"]["median"] is not None]
+        p95 = [m["phase_error"]["p95"] for m in per.values() if m["phase_error"]["p95"] is not None]
+        lat = [m["latency_us"]["median"] for m in per.values()]
+        lat99 = [m["latency_us"]["p99"] for m in per.values()]
+        lines.append(
+            f"| {method} | {_fmt(float(np.mean(acc)) if acc else None, 3)} | "
+            f"{_fmt(float(np.mean(acc_all)) if acc_all else None, 3)} | "
+            f"{_fmt(float(np.median(med)) if med else None, 4)} / {_fmt(float(np.max(p95)) if p95 else None, 4)} | "
+            f"{_fmt(float(np.median(lat)), 1)} / {_fmt(float(np.max(lat99)), 1)} |"
+        )
+    return "\n".join(lines)
+
+
+def evaluate_builtin(seed=0, quick=False, include_hmm=True, progress=None):
+    """``coarm evaluate`` on the built-in peg transfer: the suite, its ablations and the recognition baselines.
+
+    Parameters
+    ----------
+    seed : int
+        Seed of the demonstrations and the simulated operators.
+    quick : bool
+        Three executions and no HMM, for tests and CI.
+    include_hmm : bool
+    progress : callable, optional
+        ``progress(text)``.
+
+    Returns
+    -------
+    report : dict
+        ``{"task", "seed", "suite": {variant: {execution: metrics}}, "baselines": {...}}``.
+    runs : dict
+        ``{variant: {execution: FollowRun}}``, and ``executions``, ``demos``, ``model`` for plotting.
+    """
+    from .model import fit
+    from .scenarios import peg_transfer, standard_executions
+
+    demos = peg_transfer(seed=seed)
+    model = fit(demos)
+    executions = standard_executions(demos, seed=seed)
+    if quick:
+        executions = {k: executions[k] for k in ("steady", "slow-pauses", "intent-change")}
+    results, runs = evaluate_suite(model, demos, executions, progress=progress)
+    if progress is not None:
+        progress("recognition baselines")
+    baselines = recognition_baselines(
+        model, demos, executions, include_hmm=include_hmm and not quick, max_windows=100 if quick else 400
+    )
+    report = {"task": "peg-transfer", "seed": int(seed), "quick": bool(quick), "suite": results,
+              "baselines": baselines}  # fmt: skip
+    return report, {"runs": runs, "executions": executions, "demos": demos, "model": model}

@@ -959,8 +959,8 @@ def _run_starts(state, joinable, database, tolerance):
 
 def _track_reference(
     kept, kept_scores, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed,
-    y, n_arms, wp, wq, kd, t_track, t_blind, v_track, rate, dt, period, sigma_f, sigma_b, growth, jump, tolerance,
-    horizon, min_speed, current, out_t, out_blind, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
+    y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, period, sigma_f, sigma_b, growth, jump,
+    tolerance, horizon, min_speed, current, out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
 ):  # fmt: skip
     """One update of the per-demonstration tracks (NumPy reference of :func:`_track_kernel`)."""
     if len(kept):
@@ -997,9 +997,21 @@ def _track_reference(
     # the tracks: continue near the prediction, or re-enter from the best track
     reenter = float(np.max(v_track)) + jump
     at = np.clip(pred, lo, hi)
-    off = at - pred
-    grown = growth * t_blind[demo]
-    cont = v_track[demo] - 0.5 * off**2 / (np.where(off >= 0.0, sigma_f, sigma_b) ** 2 + grown**2)
+    # free between the prediction and the end of the dwell the track is in (the leader may leave it any time)
+    # ... but only once the leader no longer matches the dwell's pose: within twice the match tolerance
+    # (the noise of a best match over many runs) it may still be there, and skipping the rest of the
+    # dwell would put the follower ahead
+    n_demos = len(t_track)
+    still = np.zeros(n_demos, bool)
+    for d in range(n_demos):
+        r = prev_run[d]
+        if r >= 0 and np.isfinite(out_near[d]):
+            still[d] = _distances(run_state[r : r + 1], y, n_arms, wp, wq)[0] <= out_near[d] + 2.0 * tolerance
+    upper = np.where(still[demo], pred, np.maximum(pred, (t_late + rate * dt)[demo]))
+    ahead = np.maximum(at - upper, 0.0)
+    behind = np.maximum(pred - at, 0.0)
+    grown2 = (growth * t_blind[demo]) ** 2
+    cont = v_track[demo] - 0.5 * ahead**2 / (sigma_f**2 + grown2) - 0.5 * behind**2 / (sigma_b**2 + grown2)
     base = np.maximum(cont, reenter)
     # within `tolerance` of the demo's best match distances count little: in a dwell, or below the
     # noise, the motion model places the phase, not the noise
@@ -1013,6 +1025,7 @@ def _track_reference(
     out_t[:] = t_track
     out_jumped[:] = False
     out_blind[:] = t_blind + dt
+    out_late[:] = t_late
     for k in order[first]:
         d = demo[k]
         r = idx[k]
@@ -1020,7 +1033,9 @@ def _track_reference(
         out_v[d] = base[k] + node_score[k]
         out_jumped[d] = reenter > cont[k]
         out_t[d] = lo[k] if out_jumped[d] else at[k]
-        if run_speed[r] >= min_speed and run_hi[r] - run_lo[r] <= 2.0 * period:
+        dwell = run_hi[r] - run_lo[r] > 2.0 * period
+        out_late[d] = run_hi[r] if dwell else out_t[d]
+        if run_speed[r] >= min_speed and not dwell:
             out_blind[d] = 0.0
     top = float(np.max(out_v))
     if np.isfinite(top):
@@ -1040,8 +1055,8 @@ def _distances(states, y, n_arms, wp, wq):
 
 def _track_kernel(
     kept, kept_scores, n_kept, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed,
-    y, n_arms, wp, wq, kd, t_track, t_blind, v_track, rate, dt, period, sigma_f, sigma_b, growth, jump, tolerance,
-    horizon, min_speed, current, out_t, out_blind, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
+    y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, period, sigma_f, sigma_b, growth, jump,
+    tolerance, horizon, min_speed, current, out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
     w_all, w_moving, select, run_dist,
 ):  # fmt: skip
     """One update of the per-demonstration tracks, as loops (compiled with numba).
@@ -1101,6 +1116,25 @@ def _track_kernel(
             d = run_demo[r]
             if ds < out_near[d]:
                 out_near[d] = ds
+    for d in range(n_demos):
+        # out_blind holds, until the end, whether the leader still matches the pose of the run the track
+        # was in: then the rest of a dwell may not be skipped
+        out_blind[d] = 0.0
+        r = prev_run[d]
+        if r >= 0 and out_near[d] < np.inf:
+            ds = 0.0
+            for a in range(n_arms):
+                o = POSE_SIZE * a
+                dx = run_state[r, o] - y[o]
+                dy = run_state[r, o + 1] - y[o + 1]
+                dz = run_state[r, o + 2] - y[o + 2]
+                dot = abs(
+                    run_state[r, o + 3] * y[o + 3] + run_state[r, o + 4] * y[o + 4]
+                    + run_state[r, o + 5] * y[o + 5] + run_state[r, o + 6] * y[o + 6]
+                )  # fmt: skip
+                ds += wp * math.sqrt(dx * dx + dy * dy + dz * dz) + wq * 2.0 * math.acos(min(dot, 1.0))
+            if ds <= out_near[d] + 2.0 * tolerance:
+                out_blind[d] = 1.0
     for k in range(n_kept):  # pass 2: the pose's own timing, and the best run, per demo
         v = kept[k]
         score = kept_scores[k]
@@ -1112,11 +1146,18 @@ def _track_kernel(
                 w_all[d] = run_dist[r]  # the best match near the prediction ...
                 w_moving[d] = r  # ... and its run
             at = min(max(pred, run_lo[r]), run_hi[r])
-            off = at - pred
-            sig = sigma_f if off >= 0.0 else sigma_b
-            # time spent where the pose cannot time the leader widens the prior: a rate error accumulates
-            grown = growth * t_blind[d]
-            cont = v_track[d] - 0.5 * off * off / (sig * sig + grown * grown)
+            # free between the prediction and the end of the dwell the track is in (the leader may leave
+            # it any time); beyond, a Gaussian cost widened by the time spent where the pose cannot time
+            # the leader (a rate error accumulates there)
+            upper = pred if out_blind[d] > 0.5 else max(pred, t_late[d] + rate * dt)
+            ahead = at - upper if at > upper else 0.0
+            behind = pred - at if at < pred else 0.0
+            grown2 = (growth * t_blind[d]) * (growth * t_blind[d])
+            cont = (
+                v_track[d]
+                - 0.5 * ahead * ahead / (sigma_f * sigma_f + grown2)
+                - 0.5 * behind * behind / (sigma_b * sigma_b + grown2)
+            )
             base = cont if cont >= reenter else reenter
             penalty = (e - tolerance if e > tolerance else 0.0) + _IN_TOLERANCE_WEIGHT * min(e, tolerance)
             sel = base + score - kd * penalty
@@ -1126,11 +1167,14 @@ def _track_kernel(
                 out_v[d] = base + score
                 out_jumped[d] = reenter > cont
                 out_t[d] = run_lo[r] if reenter > cont else at
+                out_late[d] = run_hi[r] if run_hi[r] - run_lo[r] > 2.0 * period else out_t[d]
     top = -np.inf
     for d in range(n_demos):
         c = out_run[d]
         informative = c >= 0 and run_speed[c] >= min_speed and run_hi[c] - run_lo[c] <= 2.0 * period
         out_blind[d] = 0.0 if informative else t_blind[d] + dt
+        if c < 0:
+            out_late[d] = t_late[d]
         r = int(w_moving[d])
         if r >= 0 and run_speed[r] >= min_speed and run_hi[r] - run_lo[r] <= 2.0 * period:
             # the pose times the leader to about tolerance / speed where the demonstrated leader moves
@@ -1175,6 +1219,7 @@ def _summarize(v, near, current, summary):
 
 
 _TRACK_KERNEL = jit(_track_kernel)
+
 
 class TempoRegression:
     """The operator's rate as the weighted least-squares slope of demonstration time over wall time.
@@ -1368,12 +1413,15 @@ class Recognizer:
         n = self.n_demos
         self._t = np.zeros(n)
         self._blind = np.zeros(n)
+        self._late = np.zeros(n)
         self._v = np.zeros(n)
         self._t_new = np.zeros(n)
         self._blind_new = np.zeros(n)
+        self._late_new = np.zeros(n)
         self._v_new = np.zeros(n)
         self._near = np.zeros(n)
-        self._sample = np.zeros(n, np.int64)
+        self._run = np.full(n, -1, np.int64)
+        self._run_new = np.full(n, -1, np.int64)
         self._jumped = np.zeros(n, np.bool_)
         self._select = np.zeros(n)
         self._time = np.zeros(n)
@@ -1412,6 +1460,8 @@ class Recognizer:
         self.result.clear()
         self._t[:] = 0.0
         self._blind[:] = 0.0
+        self._late[:] = 0.0
+        self._run[:] = -1
         self._v[:] = 0.0
         self._rate = self.settings.initial_rate
         self._tempo.reset(self._rate)
@@ -1449,29 +1499,31 @@ class Recognizer:
         res = self.search.search(window, copy=False)
         y = window[-1]
         outputs = (
-            self._t_new, self._blind_new, self._v_new, self._near, self._sample, self._jumped, self._time, self._var,
+            self._t_new, self._blind_new, self._late_new, self._v_new, self._near, self._run_new, self._jumped, self._time, self._var,
             self._summary,
         )  # fmt: skip
         if self.backend == "numba":
             _TRACK_KERNEL(
-                res.kept, res.kept_scores, len(res.kept), *self._args, y, *self._geometry, self._t, self._blind,
+                res.kept, res.kept_scores, len(res.kept), *self._args, y, *self._geometry, self._t, self._blind, self._late, self._run,
                 self._v, self._rate, dt, *self._params, self._demo, *outputs, *self._scratch,
             )  # fmt: skip
         else:
             _track_reference(
-                res.kept, res.kept_scores, *self._args, y, *self._geometry, self._t, self._blind, self._v,
+                res.kept, res.kept_scores, *self._args, y, *self._geometry, self._t, self._blind, self._late, self._run, self._v,
                 self._rate, dt, *self._params, self._demo, *outputs,
             )  # fmt: skip
         # the new tracks become the current ones (swap buffers rather than copy)
         self._t, self._t_new = self._t_new, self._t
         self._blind, self._blind_new = self._blind_new, self._blind
+        self._late, self._late_new = self._late_new, self._late
+        self._run, self._run_new = self._run_new, self._run
         self._v, self._v_new = self._v_new, self._v
         best, runner, nearest = int(self._summary[0]), int(self._summary[1]), float(self._summary[2])
         r = self.result
         r.switched = best != self._demo and r.updates > 0
         r.jumped = bool(self._jumped[best])
         self._clock += dt
-        if r.switched or r.jumped or self._sample[best] < 0:
+        if r.switched or r.jumped or self._run[best] < 0:
             self._tempo.restart()
         elif self._var[best] < math.inf:
             # what the leader's pose says about the time, whatever the prior: precise where the
