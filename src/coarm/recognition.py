@@ -959,8 +959,9 @@ def _run_starts(state, joinable, database, tolerance):
 
 def _track_reference(
     kept, kept_scores, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed,
-    y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, period, sigma_f, sigma_b, growth, jump,
-    tolerance, horizon, min_speed, current, out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
+    y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, period, sigma_f, sigma_b,
+    growth, jump, tolerance, horizon, min_speed, current,
+    out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
 ):  # fmt: skip
     """One update of the per-demonstration tracks (NumPy reference of :func:`_track_kernel`)."""
     if len(kept):
@@ -1055,8 +1056,9 @@ def _distances(states, y, n_arms, wp, wq):
 
 def _track_kernel(
     kept, kept_scores, n_kept, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed,
-    y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, period, sigma_f, sigma_b, growth, jump,
-    tolerance, horizon, min_speed, current, out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
+    y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, period, sigma_f, sigma_b,
+    growth, jump, tolerance, horizon, min_speed, current,
+    out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
     w_all, w_moving, select, run_dist,
 ):  # fmt: skip
     """One update of the per-demonstration tracks, as loops (compiled with numba).
@@ -1499,18 +1501,19 @@ class Recognizer:
         res = self.search.search(window, copy=False)
         y = window[-1]
         outputs = (
-            self._t_new, self._blind_new, self._late_new, self._v_new, self._near, self._run_new, self._jumped, self._time, self._var,
-            self._summary,
+            self._t_new, self._blind_new, self._late_new, self._v_new, self._near, self._run_new, self._jumped,
+            self._time, self._var, self._summary,
         )  # fmt: skip
+        tracks = (self._t, self._blind, self._late, self._run, self._v, self._rate, dt)
         if self.backend == "numba":
             _TRACK_KERNEL(
-                res.kept, res.kept_scores, len(res.kept), *self._args, y, *self._geometry, self._t, self._blind, self._late, self._run,
-                self._v, self._rate, dt, *self._params, self._demo, *outputs, *self._scratch,
+                res.kept, res.kept_scores, len(res.kept), *self._args, y, *self._geometry, *tracks, *self._params,
+                self._demo, *outputs, *self._scratch,
             )  # fmt: skip
         else:
             _track_reference(
-                res.kept, res.kept_scores, *self._args, y, *self._geometry, self._t, self._blind, self._late, self._run, self._v,
-                self._rate, dt, *self._params, self._demo, *outputs,
+                res.kept, res.kept_scores, *self._args, y, *self._geometry, *tracks, *self._params, self._demo,
+                *outputs,
             )  # fmt: skip
         # the new tracks become the current ones (swap buffers rather than copy)
         self._t, self._t_new = self._t_new, self._t
