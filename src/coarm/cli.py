@@ -250,16 +250,96 @@ COMMANDS["inspect"] = ("describe a model file: task, demonstrations, tree levels
                        _inspect_run)  # fmt: skip
 
 
+# -- coarm evaluate -------------------------------------------------------------------------------
+
+
+def _evaluate_args(p):
+    p.add_argument("--json", metavar="PATH", help="also write every number as JSON")
+    p.add_argument("--plots", metavar="DIR", help="also write comparison figures to this folder")
+    p.add_argument("--quick", action="store_true", help="three executions, no HMM baseline (seconds, for CI)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the built-in demonstrations and operators")
+    p.add_argument("--jigsaws", metavar="DIR", help="also evaluate leave-one-user-out on a JIGSAWS task folder")
+    p.add_argument("--peeling", metavar="FILE", help="also evaluate on the peeling recordings (.mat)")
+
+
+def _write_json(path, document):
+    import json
+
+    from .io import atomic_open
+
+    with atomic_open(path, "w") as f:
+        json.dump(document, f, indent=2, sort_keys=True, default=float)
+        f.write("\n")
+
+
+def _evaluate_run(args):
+    from . import evaluation
+
+    report, extra = evaluation.evaluate_builtin(
+        seed=args.seed, quick=args.quick, progress=lambda text: _say("evaluate", text)
+    )
+    print("## Follower on the built-in peg transfer (500 Hz operators, against the in-sync ground truth)\n")
+    print(evaluation.suite_table(report["suite"]))
+    print("\n## Recognition: coarm and the baselines\n")
+    print(evaluation.baselines_table(report["baselines"]))
+    for option, name in ((args.jigsaws, "evaluate_jigsaws"), (args.peeling, "evaluate_peeling")):
+        if option:
+            function = getattr(evaluation, name, None)
+            if function is None:
+                raise CoarmError(f"this coarm has no {name}")
+            result = function(option, progress=lambda text: _say("evaluate", text))
+            report[name.split("_", 1)[1]] = result
+            table = getattr(evaluation, name.split("_", 1)[1] + "_table", None)
+            if table is not None:
+                print(f"\n## {name.split('_', 1)[1]}\n")
+                print(table(result))
+    if args.plots:
+        import os
+
+        from . import plots
+
+        os.makedirs(args.plots, exist_ok=True)
+        plots.plot_metrics(report["suite"], os.path.join(args.plots, "metrics.png"))
+        _say("evaluate", f"figures in {args.plots}")
+    if args.json:
+        _write_json(args.json, report)
+        _say("evaluate", f"wrote {args.json}")
+    return 0
+
+
+COMMANDS["evaluate"] = (
+    "scenario metrics of the follower, its ablations and the recognition baselines (tables; JSON with --json)",
+    _evaluate_args,
+    _evaluate_run,
+)
+
+
+# -- coarm demo -----------------------------------------------------------------------------------
+
+
 def _demo_args(p):
     p.add_argument("-o", "--output", default="coarm-demo", help="folder for figures, metrics and report")
+    p.add_argument("--seed", type=int, default=0, help="seed of the demonstrations and operators")
+
+
+def _demo_run(args):
+    from .demo import run_demo
+
+    run_demo(args.output, seed=args.seed, progress=lambda text: _say("demo", text))
+    return 0
+
+
+COMMANDS["demo"] = (
+    "the whole story on built-in data: peg-transfer demonstrations, fit, simulated operators, figures, report",
+    _demo_args,
+    _demo_run,
+)
 
 
 def _json_args(p):
     p.add_argument("--json", metavar="PATH", help="also write the results as JSON")
 
 
-_placeholder("demo", "the whole story on built-in data: demos, fit, run, plots, report", 6, _demo_args)
-_placeholder("evaluate", "scenario metrics, ablations and baselines", 6, _json_args)
 _placeholder("bench", "latency and build-time benchmarks", 4, _json_args)
 
 

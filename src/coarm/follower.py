@@ -432,9 +432,7 @@ class Follower:
     def _switch(self, rec):
         """Switch the DMPs to the recognized demonstration, continuing from the nearest follower pose."""
         j = rec.demo
-        progress = nearest_progress(
-            self.model.dmps, j, self._pose, rec.time, self.settings.projection_window
-        )
+        progress = nearest_progress(self.model.dmps, j, self._pose, rec.time, self.settings.projection_window)
         self.dmp.switch(j, progress)
         self._leader_phase = rec.phase
 
