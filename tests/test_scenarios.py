@@ -218,7 +218,7 @@ def test_follower_at_phase_gives_every_follower_channel(pegs):
 
 
 def test_standard_suite_covers_the_operators(suite, pegs):
-    assert set(suite) == {"steady", "slow-pauses", "fast", "wander", "noisy", "intent-change"}
+    assert set(suite) == {"steady", "slow-pauses", "fast", "wander", "noisy", "intent-change", "hard"}
     assert len({e.demo_labels[0] for e in suite.values()}) >= 4  # every demo replayed somewhere
     for e in suite.values():
         assert e.rate == 500.0
@@ -496,7 +496,7 @@ def test_camera_keeps_both_tools_in_view(endoscope):
 
 def test_simulator_works_with_several_leaders(endoscope):
     ex = standard_executions(endoscope)
-    assert set(ex) == {"steady", "slow-pauses", "fast", "wander", "noisy", "intent-change"}
+    assert set(ex) == {"steady", "slow-pauses", "fast", "wander", "noisy", "intent-change", "hard"}
     for e in ex.values():
         assert e.leaders == ("tool_a", "tool_b") and e.followers == ("camera",)
         assert e.states.shape == (e.n_ticks, 14)
@@ -559,3 +559,15 @@ def test_cli_bad_input_is_one_line(tmp_path, capsys):
     blocker.write_text("")
     assert cli.main(["scenario", "endoscope", "-o", str(blocker)]) == 1
     assert "not a folder" in capsys.readouterr().err
+
+
+def test_lead_in_waits_at_the_start_pose(pegs):
+    e = simulate_operator(pegs, 0, OperatorProfile(lead_in=1.5), rate=200.0)
+    still = e.t < 1.5 - 1e-9
+    assert still.sum() == 300
+    assert np.all(e.phase[still] == 0.0) and np.all(e.paused[still])
+    assert np.all(e.clean_states[still] == e.clean_states[0])
+    plain = simulate_operator(pegs, 0, OperatorProfile(), rate=200.0)
+    assert np.allclose(e.clean_states[300:], plain.clean_states) and np.allclose(e.t[300:] - 1.5, plain.t)
+    with pytest.raises(SettingsError):
+        OperatorProfile(lead_in=-1.0)

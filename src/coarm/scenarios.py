@@ -683,6 +683,10 @@ class OperatorProfile:
         Phase of the second demonstration where the operator joins it;
         default ``switch_at_phase`` (the same stage of the task), which keeps
         the true phase non-decreasing across the switch.
+    lead_in : float
+        Seconds the operator holds the leader at the start pose before the
+        task begins (phase 0, marked as a pause): an operator who waits at a
+        rest pose that every demonstration shares.
     """
 
     speed: object = 1.0
@@ -697,6 +701,7 @@ class OperatorProfile:
     switch_at_phase: float | None = None
     switch_blend: float = 1.0
     switch_to_phase: float | None = None
+    lead_in: float = 0.0
 
     def __post_init__(self):
         speed = self.speed
@@ -726,6 +731,9 @@ class OperatorProfile:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, numbers.Real) and math.isfinite(v) and v > 0):
                 raise SettingsError(f"{name} must be a positive number of seconds, got {v!r}")
+        lead = self.lead_in
+        if isinstance(lead, bool) or not (isinstance(lead, numbers.Real) and math.isfinite(lead) and lead >= 0):
+            raise SettingsError(f"lead_in must be a number of seconds >= 0, got {lead!r}")
         for name in ("position_noise", "orientation_noise"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, numbers.Real) and math.isfinite(v) and v >= 0):
@@ -1098,6 +1106,17 @@ def simulate_operator(demos, demo, profile=None, rate=500.0, seed=0, name=None):
             mixed[:, ql] = slerp(from_a[:, ql], to_b[:, ql], w)
         clean[switching] = mixed
 
+    if profile.lead_in > 0:
+        # the operator waits at the start pose before the task begins: phase 0, a pause
+        n_lead = int(round(profile.lead_in * rate))
+        t = np.concatenate([np.arange(n_lead) / rate, t + n_lead / rate])
+        phase = np.concatenate([np.zeros(n_lead), phase])
+        speed = np.concatenate([np.zeros(n_lead), speed])
+        paused = np.concatenate([np.ones(n_lead, dtype=bool), paused])
+        switching = np.concatenate([np.zeros(n_lead, dtype=bool), switching])
+        demo_idx = np.concatenate([np.full(n_lead, demo_idx[0], dtype=np.int64), demo_idx])
+        clean = np.concatenate([np.repeat(clean[:1], n_lead, axis=0), clean], axis=0)
+
     # the demonstrated followers at the true phase: the in-sync targets
     f_poses = {a: np.empty((len(t), POSE_SIZE)) for a in followers}
     f_scalars = {a: {c: np.empty(len(t)) for c in demos.scalar_channels(a)} for a in followers}
@@ -1182,6 +1201,9 @@ def standard_profiles(demos):
     * ``wander``: speed wandering smoothly over 0.5x-2x.
     * ``noisy``: 1x with 0.5 mm position noise, 0.5 degree orientation noise
       (per axis) and 10 % quaternion sign flips.
+    * ``hard``: everything at once: waits 2 s at the shared rest pose before
+      starting, speed wandering over 0.6x-1.6x, a 1 s pause, 0.5 mm / 0.5 degree
+      noise and 5 % sign flips.
     * ``intent-change``: starts on the first demonstration, switches to the
       last one in mid-reach (the fastest leader motion of the first quarter),
       1 s blend. In the peg transfer both followers still rest there, so the
@@ -1193,7 +1215,7 @@ def standard_profiles(demos):
     """
     n = len(demos)
     leaders = demos.task.leaders
-    slow, first, last = 1 % n, 0, n - 1
+    slow, first, last, hard = 1 % n, 0, n - 1, 2 % n
     pause_at = (moving_phase(demos[slow], leaders, 0.02, 0.25), moving_phase(demos[slow], leaders, 0.25, 0.5))
     return {
         "steady": (0, OperatorProfile()),
@@ -1207,6 +1229,17 @@ def standard_profiles(demos):
         "intent-change": (
             first,
             OperatorProfile(switch_to=last, switch_at_phase=moving_phase(demos[first], leaders, 0.02, 0.25)),
+        ),
+        "hard": (
+            hard,
+            OperatorProfile(
+                wander=(0.6, 1.6),
+                pauses=((moving_phase(demos[hard], leaders, 0.25, 0.5), 1.0),),
+                position_noise=0.0005,
+                orientation_noise=math.radians(0.5),
+                sign_flip_probability=0.05,
+                lead_in=2.0,
+            ),
         ),
     }
 
