@@ -171,7 +171,7 @@ def run_demo(directory, seed=0, progress=None):
         demos=demos,
     )  # fmt: skip
     plots.plot_intent_change(demos, executions["intent-change"], runs["coarm"]["intent-change"],
-                             os.path.join(out, figures[3][1]))  # fmt: skip
+                             os.path.join(out, figures[3][1]), model=model)  # fmt: skip
     plots.plot_metrics(results, os.path.join(out, figures[4][1]))
 
     targets = check_targets(results)

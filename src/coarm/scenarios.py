@@ -1196,7 +1196,8 @@ def standard_profiles(demos):
 
     * ``steady``: 1x, noise free.
     * ``slow-pauses``: 0.5x with two pauses (1.5 s and 3 s) at the fastest
-      leader motion in the first and second quarter of the task.
+      leader motion in the first quarter and in 55-80 % of the task (where, in
+      the peg transfer, the follower moves as well).
     * ``fast``: 1.6x.
     * ``wander``: speed wandering smoothly over 0.5x-2x.
     * ``noisy``: 1x with 0.5 mm position noise, 0.5 degree orientation noise
@@ -1216,7 +1217,8 @@ def standard_profiles(demos):
     n = len(demos)
     leaders = demos.task.leaders
     slow, first, last, hard = 1 % n, 0, n - 1, 2 % n
-    pause_at = (moving_phase(demos[slow], leaders, 0.02, 0.25), moving_phase(demos[slow], leaders, 0.25, 0.5))
+    # the second pause falls where the follower moves too: halting must show in the follower's motion
+    pause_at = (moving_phase(demos[slow], leaders, 0.02, 0.25), moving_phase(demos[slow], leaders, 0.55, 0.8))
     return {
         "steady": (0, OperatorProfile()),
         "slow-pauses": (slow, OperatorProfile(speed=0.5, pauses=((pause_at[0], 1.5), (pause_at[1], 3.0)))),
