@@ -899,6 +899,8 @@ class _TimeMap:
         phase = np.interp(g, self.time_grid, self.phase_grid)
         if len(self.at):
             phase = np.where(paused, self.at[ii], phase)
+            # the ramp's interpolated phase may round a hair past the pause's exact phase
+            phase = np.maximum.accumulate(phase)
         speed = self.speed_fn(phase) * rate
         return phase, paused, speed
 
