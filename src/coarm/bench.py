@@ -335,7 +335,7 @@ def database_build_benchmark(scales=(1, 10), repeats=5, quick=False, demonstrati
     Returns
     -------
     dict
-        Per scale (``"1x"``, ``"10x"``): ``samples``, ``build_s`` {median, min},
+        Per scale (``"1x"``, ``"10x"``): ``samples``, ``build_s`` {median, min, max},
         ``peak_mib`` (tracemalloc peak of one build, inputs excluded),
         ``bytes_per_sample``, ``levels``, ``last_level_nodes``.
     """
@@ -356,7 +356,7 @@ def database_build_benchmark(scales=(1, 10), repeats=5, quick=False, demonstrati
         tracemalloc.stop()
         out[key] = {
             "samples": db.n_samples,
-            "build_s": {"median": float(np.median(times)), "min": float(np.min(times))},
+            "build_s": {"median": float(np.median(times)), "min": float(np.min(times)), "max": float(np.max(times))},
             "peak_mib": peak / 2**20,
             "bytes_per_sample": peak / db.n_samples,
             "levels": db.n_levels,
@@ -460,7 +460,7 @@ def speedup_vs_bruteforce(
     budget_s : float
         Brute-force seconds per configuration.
     quick : bool
-        Paper scale, 6 windows, 3 s budget.
+        Paper scale, 6 windows, 1 s budget.
     demonstrations : DemonstrationSet or str, optional
         A set to measure (then scale 1 only), or the source of
         :func:`scaled_demonstrations` (default ``"peg-transfer"``).
@@ -479,7 +479,7 @@ def speedup_vs_bruteforce(
     from .recognition import HierarchicalSearch, RecognitionSettings
 
     if quick:
-        scales, n_windows, budget_s = (1,), 6, 3.0
+        scales, n_windows, budget_s = (1,), 6, 1.0
     out = {}
     clock = time.perf_counter_ns
     for key, demos in _configurations(scales, demonstrations):
@@ -783,3 +783,1007 @@ def _movement_primitives_runner(demos, n_basis, dt, n_demo_ticks):
         return out
 
     return run
+
+
+# -- the whole controller: recognition + follower, the follow command, the soak -------------------
+
+
+def machine_info():
+    """What the numbers were measured on: CPUs, versions, the backend, the date and the load.
+
+    Returns
+    -------
+    dict
+        ``cpu_count``, ``cpus_usable`` (this process's affinity), ``cpu_model``,
+        ``python``, ``numpy``, ``numba`` (``None`` when not installed),
+        ``backend`` (what ``"auto"`` resolves to), ``platform``, ``date`` (UTC,
+        ISO 8601) and ``load_average`` (1, 5, 15 min: other processes share the machine).
+    """
+    import datetime
+    import os
+    import platform
+
+    from .compiled import resolve_backend
+
+    try:
+        import numba
+
+        numba_version = numba.__version__
+    except ImportError:  # an optional extra
+        numba_version = None
+    model = None
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), None)
+    except OSError:
+        pass
+    return {
+        "cpu_count": os.cpu_count(),
+        "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "cpu_model": model,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "numba": numba_version,
+        "backend": resolve_backend("auto"),
+        "platform": platform.platform(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "load_average": [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None,
+    }
+
+
+def model_with_backend(model, backend):
+    """The same fitted model with recognition and DMPs set to another kernel backend.
+
+    The database and DMPs are shared, not refitted: the backend is a run-time
+    setting (``recognition.backend``, ``dmp.backend``).
+
+    Parameters
+    ----------
+    model : Model
+    backend : {"auto", "numpy", "numba"}
+
+    Returns
+    -------
+    Model
+    """
+    from .model import Model
+
+    settings = model.settings.replace(recognition__backend=backend, dmp__backend=backend)
+    return Model(model.task, model.labels, model.sample_period, model.database, model.dmps, settings)
+
+
+def controller_inputs(demonstrations=None, rate=500.0, seed=0):
+    """The built-in peg transfer at paper scale, its fitted model and the standard executions.
+
+    Parameters
+    ----------
+    demonstrations : DemonstrationSet, optional
+        Default: :func:`coarm.scenarios.peg_transfer` ``(seed=0)``.
+    rate : float
+        Control rate of the executions, Hz.
+    seed : int
+        Seed of the executions.
+
+    Returns
+    -------
+    model : Model
+        Fitted with default settings.
+    executions : dict of str to Execution
+        :func:`coarm.scenarios.standard_executions`.
+    """
+    from .model import fit
+    from .scenarios import peg_transfer, standard_executions
+
+    demos = peg_transfer(seed=0) if demonstrations is None else demonstrations
+    return fit(demos), standard_executions(demos, seed=seed, rate=rate)
+
+
+_STATUS_INDEX = {}
+#: Ticks of each execution used by the quick controller benchmarks.
+_QUICK_TICKS = 600
+
+
+def _time_ticks(follower, t, states, wall, cpu, updated, start, offset=0.0, status=None):
+    """Step ``follower`` through ticks, timing each :meth:`~coarm.follower.Follower.step_into`.
+
+    ``wall`` gets ``perf_counter_ns`` differences, ``cpu`` this thread's CPU time
+    (``thread_time_ns``, read outside the wall-clock pair, so it costs the wall
+    figure nothing; it includes about one clock read, ~0.2 us): a tick whose
+    wall time far exceeds its CPU time was preempted by another process.
+    ``updated`` records whether the recognizer produced a new answer.
+
+    Parameters
+    ----------
+    follower : Follower
+    t : list of float
+        Tick times, seconds (a list: the per-tick path gets Python floats).
+    states : ndarray, shape (k, 7 L)
+    wall, cpu : ndarray of int64
+    updated : ndarray of bool
+    start : int
+        First index of the outputs to fill.
+    offset : float
+        Added to every time stamp, seconds.
+    status : ndarray of int8, optional
+        Filled with the follower's status after each tick (index into
+        :data:`~coarm.follower.FOLLOWER_STATUS`).
+
+    Returns
+    -------
+    int
+        The next free index.
+    """
+    clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
+    step = follower.step_into
+    result = follower.recognizer.result
+    i = start
+    for k in range(len(t)):
+        tick = t[k] + offset
+        state = states[k]
+        c0 = cpu_clock()
+        w0 = clock()
+        step(tick, state)
+        w1 = clock()
+        c1 = cpu_clock()
+        wall[i] = w1 - w0
+        cpu[i] = c1 - c0
+        updated[i] = result.updated
+        if status is not None:
+            status[i] = _STATUS_INDEX[follower.status]
+        i += 1
+    return i
+
+
+def _latency_us(ns, mask=None):
+    """{median, p99, p999, max, n} in microseconds (of ``ns[mask]`` when a mask is given)."""
+    ns = np.asarray(ns if mask is None else ns[mask], dtype=float)
+    if not len(ns):
+        return {"median": None, "p99": None, "p999": None, "max": None, "n": 0}
+    return {
+        "median": float(np.median(ns) / 1e3),
+        "p99": float(np.percentile(ns, 99) / 1e3),
+        "p999": float(np.percentile(ns, 99.9) / 1e3),
+        "max": float(ns.max() / 1e3),
+        "n": int(len(ns)),
+    }
+
+
+def _tick_stats(wall, cpu, updated):
+    """Wall-clock tick statistics, the same over recognition ticks, and the CPU-time view."""
+    out = _latency_us(wall)
+    rec = _latency_us(wall, updated)
+    out["p99_recognition_ticks"] = rec["p99"]
+    out["median_recognition_ticks"] = rec["median"]
+    out["n_recognition_ticks"] = rec["n"]
+    out["cpu_us"] = {k: v for k, v in _latency_us(cpu).items() if k != "n"}
+    out["cpu_us"]["p99_recognition_ticks"] = _latency_us(cpu, updated)["p99"]
+    # share of the timed wall-clock time this thread actually ran: below 1, other processes had the CPU
+    out["cpu_share"] = float(np.sum(cpu) / max(np.sum(wall), 1))
+    out["preempted_ticks"] = float(np.mean(wall - cpu > 50_000))  # more than 50 us off the CPU
+    return out
+
+
+def _execution_inputs(executions, max_ticks=None):
+    """``{name: (t as a list, states)}``, each cut to ``max_ticks`` ticks when given."""
+    out = {}
+    for name, ex in executions.items():
+        k = len(ex.t) if max_ticks is None else min(len(ex.t), max_ticks)
+        out[name] = (ex.t[:k].tolist(), np.ascontiguousarray(ex.states[:k]))
+    return out
+
+
+def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disabled=True, samples=None):
+    """Per-tick latency of recognition + follower together (:meth:`~coarm.follower.Follower.step_into`).
+
+    Every tick of every standard execution (500 Hz), each execution from a
+    reset, ``repeats`` times. Variants run interleaved execution by execution
+    in the same process: the default backend (numba where installed) with the
+    garbage collector on, as in real use; the NumPy backend (recognition and
+    DMPs) with it on; and, when ``gc_disabled``, the default backend with the
+    collector off, which shows what collections cost the tail.
+
+    Parameters
+    ----------
+    model : Model, optional
+        Default: fitted on the built-in peg transfer (:func:`controller_inputs`).
+    executions : dict of str to Execution, optional
+        Default: the standard executions of the peg transfer.
+    repeats : int
+    quick : bool
+        One pass over the first 600 ticks (1.2 s) of every execution.
+    gc_disabled : bool
+        Also measure with the garbage collector disabled.
+    samples : dict, optional
+        Filled with the raw wall-clock nanoseconds per variant (for plots).
+
+    Returns
+    -------
+    dict
+        ``tick_us`` (default backend, gc on): {median, p99, p999, max, n,
+        p99_recognition_ticks, median_recognition_ticks, n_recognition_ticks,
+        cpu_us {...}, cpu_share, preempted_ticks, gc_collections}, ``backend``; ``tick_us_numpy``
+        (the same for NumPy), ``numpy_over_default`` {median, p99} ratios;
+        ``tick_us_gc_disabled`` and ``gc_on_over_off`` {median, p99} when asked;
+        ``ticks_per_pass`` and ``repeats``.
+    """
+    import gc
+
+    from .compiled import resolve_backend
+
+    if model is None or executions is None:
+        fitted, standard = controller_inputs()
+        model = fitted if model is None else model
+        executions = standard if executions is None else executions
+    if quick:
+        repeats = 1
+    inputs = _execution_inputs(executions, _QUICK_TICKS if quick else None)
+    default = resolve_backend(model.settings.recognition.backend)
+    followers = {default: model_with_backend(model, default).follower()}
+    variants = [(default, True)]
+    if default != "numpy":
+        followers["numpy"] = model_with_backend(model, "numpy").follower()
+        variants.append(("numpy", True))
+    if gc_disabled:
+        variants.append((default, False))
+    per_pass = sum(len(t) for t, _ in inputs.values())
+    total = per_pass * repeats
+    wall = {v: np.zeros(total, np.int64) for v in variants}
+    cpu = {v: np.zeros(total, np.int64) for v in variants}
+    updated = {v: np.zeros(total, bool) for v in variants}
+    filled = dict.fromkeys(variants, 0)
+    collections = dict.fromkeys(variants, 0)
+    for _ in range(repeats):
+        for t, states in inputs.values():
+            for v in variants:
+                backend, gc_on = v
+                follower = followers[backend]
+                follower.reset()
+                was_enabled = gc.isenabled()
+                if not gc_on:
+                    gc.disable()
+                before = sum(s["collections"] for s in gc.get_stats())
+                try:
+                    filled[v] = _time_ticks(follower, t, states, wall[v], cpu[v], updated[v], filled[v])
+                finally:
+                    collections[v] += sum(s["collections"] for s in gc.get_stats()) - before
+                    if was_enabled:
+                        gc.enable()
+    stats = {v: _tick_stats(wall[v], cpu[v], updated[v]) for v in variants}
+    for v in variants:
+        stats[v]["gc_collections"] = collections[v]
+    if samples is not None:
+        for (backend, gc_on), ns in wall.items():
+            samples[f"tick, {backend}{'' if gc_on else ', gc off'}"] = ns
+    out = {"tick_us": stats[(default, True)], "backend": default, "ticks_per_pass": per_pass, "repeats": repeats}
+    if ("numpy", True) in stats and default != "numpy":
+        slow = stats[("numpy", True)]
+        out["tick_us_numpy"] = slow
+        out["numpy_over_default"] = {
+            "median": slow["median"] / out["tick_us"]["median"],
+            "p99": slow["p99"] / out["tick_us"]["p99"],
+        }
+    if gc_disabled:
+        off = stats[(default, False)]
+        out["tick_us_gc_disabled"] = off
+        out["gc_on_over_off"] = {"median": out["tick_us"]["median"] / off["median"],
+                                 "p99": out["tick_us"]["p99"] / off["p99"]}  # fmt: skip
+    return out
+
+
+def online_recognition_benchmark(model=None, executions=None, repeats=3, quick=False, samples=None):
+    """Latency of the online recognizer on the ticks that produce a new answer.
+
+    :meth:`~coarm.recognition.Recognizer.observe` (resampled window,
+    hierarchical search, per-demonstration tracks) timed on every tick of the
+    standard executions at 500 Hz; a new answer comes once per database
+    sample period (125 Hz on the peg transfer), the other ticks only fill the
+    window. Default backend and NumPy interleaved execution by execution.
+
+    Parameters
+    ----------
+    model : Model, optional
+    executions : dict of str to Execution, optional
+    repeats : int
+    quick : bool
+        One pass over the first 600 ticks (1.2 s) of every execution.
+    samples : dict, optional
+        Filled with the raw nanoseconds of the answering ticks per backend.
+
+    Returns
+    -------
+    dict
+        ``online_recognition_us`` {median, p99, p999, max, n} over answering
+        ticks (default backend), ``all_ticks_us`` {median, p99}, ``backend``,
+        ``numpy`` (the same for the NumPy backend) and ``numpy_over_default``
+        {median, p99}.
+    """
+    from .compiled import resolve_backend
+    from .recognition import Recognizer
+
+    if model is None or executions is None:
+        fitted, standard = controller_inputs()
+        model = fitted if model is None else model
+        executions = standard if executions is None else executions
+    if quick:
+        repeats = 1
+    inputs = _execution_inputs(executions, _QUICK_TICKS if quick else None)
+    default = resolve_backend(model.settings.recognition.backend)
+    backends = [default] + (["numpy"] if default != "numpy" else [])
+    recognizers = {
+        b: Recognizer(model.database, model.sample_period, model.settings.recognition.replace(backend=b))
+        for b in backends
+    }
+    total = repeats * sum(len(t) for t, _ in inputs.values())
+    ns = {b: np.zeros(total, np.int64) for b in backends}
+    answered = {b: np.zeros(total, bool) for b in backends}
+    filled = dict.fromkeys(backends, 0)
+    clock = time.perf_counter_ns
+    for _ in range(repeats):
+        for t, states in inputs.values():
+            for b in backends:
+                rec = recognizers[b]
+                rec.reset()
+                observe, result = rec.observe, rec.result
+                i, out, flags = filled[b], ns[b], answered[b]
+                for k in range(len(t)):
+                    tick, state = t[k], states[k]
+                    t0 = clock()
+                    observe(tick, state)
+                    out[i] = clock() - t0
+                    flags[i] = result.updated
+                    i += 1
+                filled[b] = i
+    stats = {}
+    for b in backends:
+        stats[b] = _latency_us(ns[b], answered[b])
+        everything = _latency_us(ns[b])
+        stats[b]["all_ticks_us"] = {"median": everything["median"], "p99": everything["p99"]}
+        if samples is not None:
+            samples[f"online recognition, {b}"] = ns[b][answered[b]]
+    out = {"online_recognition_us": stats[default], "backend": default}
+    if default != "numpy":
+        out["numpy"] = stats["numpy"]
+        out["numpy_over_default"] = {
+            "median": stats["numpy"]["median"] / stats[default]["median"],
+            "p99": stats["numpy"]["p99"] / stats[default]["p99"],
+        }
+    return out
+
+
+def looped_execution(executions, duration=None, n_ticks=None):
+    """Executions back to back with continuous, increasing time stamps, as one leader stream.
+
+    Each execution starts one tick period after the previous one ended; the
+    peg transfer's demonstrations all start and end at one rest pose, so the
+    joins are where an operator would pause between tasks.
+
+    Parameters
+    ----------
+    executions : dict of str to Execution
+        Cycled in their order.
+    duration : float, optional
+        Seconds of stream wanted (cut there).
+    n_ticks : int, optional
+        Ticks wanted (instead of ``duration``).
+
+    Returns
+    -------
+    t : ndarray, shape (k,)
+    states : ndarray, shape (k, 7 L)
+    """
+    pieces_t, pieces_s, count, offset = [], [], 0, 0.0
+    order = list(executions.values())
+    i = 0
+    while True:
+        ex = order[i % len(order)]
+        period = float(ex.t[1] - ex.t[0])
+        t = ex.t - ex.t[0] + offset
+        keep = len(t)
+        if n_ticks is not None:
+            keep = min(keep, n_ticks - count)
+        if duration is not None:
+            keep = min(keep, int(np.searchsorted(t, duration, side="right")))
+        pieces_t.append(t[:keep])
+        pieces_s.append(ex.states[:keep])
+        count += keep
+        offset = float(t[-1]) + period
+        i += 1
+        if keep < len(t) or (n_ticks is not None and count >= n_ticks):
+            break
+    return np.concatenate(pieces_t), np.concatenate(pieces_s)
+
+
+_REAL_TIME = None
+
+
+def _follow_command(model_path, stream_path, out_path):
+    """``python -m coarm follow`` in a fresh process, with this coarm importable; (wall s, loop s)."""
+    import os
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    global _REAL_TIME
+    if _REAL_TIME is None:
+        _REAL_TIME = re.compile(r"ticks in ([0-9.]+) s")
+    env = dict(os.environ)
+    package_root = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join([package_root, *filter(None, [env.get("PYTHONPATH")])])
+    command = [sys.executable, "-m", "coarm", "follow", str(model_path), str(stream_path), "-o", str(out_path)]
+    start = time.perf_counter()
+    done = subprocess.run(command, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - start
+    if done.returncode != 0:
+        raise RuntimeError(f"coarm follow failed ({done.returncode}): {done.stderr.strip()}")
+    found = _REAL_TIME.search(done.stderr)
+    return wall, float(found.group(1)) if found else math.nan
+
+
+def follow_realtime_benchmark(model=None, executions=None, runs=3, long_duration=60.0, quick=False):
+    """Whole-process ``coarm follow`` on 500 Hz leader streams, against the streams' duration.
+
+    The model (paper scale, fitted on the built-in peg transfer) is saved and
+    three leader streams are written as CSV: ``steady`` (the standard steady
+    execution, 22 s), ``long`` (the standard executions back to back, cut at
+    ``long_duration``) and ``startup`` (its first 0.05 s: what a process costs
+    before the first tick, imports, model load, kernel cache load). One
+    warm-up run fills numba's on-disk cache; then ``runs`` rounds, the
+    streams interleaved, each a new ``python -m coarm follow MODEL STREAM -o
+    OUT`` process timed from spawn to exit.
+
+    Parameters
+    ----------
+    model : Model, optional
+    executions : dict of str to Execution, optional
+    runs : int
+        Timed runs per stream (the median is reported).
+    long_duration : float
+        Seconds of the long stream.
+    quick : bool
+        One timed run, a 10 s long stream.
+
+    Returns
+    -------
+    dict
+        Per stream: ``ticks``, ``stream_s``, ``wall_s`` {median, min, max,
+        runs}, ``realtime_factor`` (stream seconds / median wall seconds),
+        ``loop_s`` (the follow command's own tick-loop time, median) and
+        ``loop_realtime_factor``; and ``startup_s`` (median wall time of the
+        ``startup`` stream).
+    """
+    import tempfile
+    from pathlib import Path
+
+    from .io import write_leader_stream_csv
+
+    if model is None or executions is None:
+        fitted, standard = controller_inputs()
+        model = fitted if model is None else model
+        executions = standard if executions is None else executions
+    if quick:
+        runs, long_duration = 1, 10.0
+    steady = executions["steady"] if "steady" in executions else next(iter(executions.values()))
+    leaders = model.task.leaders
+    long_t, long_states = looped_execution(executions, duration=long_duration)
+    short = max(int(round(0.05 / float(steady.t[1] - steady.t[0]))), 3)
+    streams = {
+        "steady": (steady.t, steady.states),
+        "long": (long_t, long_states),
+        "startup": (steady.t[:short], steady.states[:short]),
+    }
+    with tempfile.TemporaryDirectory(prefix="coarm-bench-") as tmp:
+        folder = Path(tmp)
+        model_path = folder / "model.npz"
+        model.save(model_path)
+        paths = {}
+        for name, (t, states) in streams.items():
+            paths[name] = folder / f"{name}.csv"
+            write_leader_stream_csv(paths[name], t, states, leaders)
+        _follow_command(model_path, paths["steady"], folder / "warm-up.csv")
+        walls = {name: [] for name in streams}
+        loops = {name: [] for name in streams}
+        for _ in range(runs):
+            for name in streams:
+                wall, loop = _follow_command(model_path, paths[name], folder / f"{name}-out.csv")
+                walls[name].append(wall)
+                loops[name].append(loop)
+    out = {}
+    for name, (t, _) in streams.items():
+        span = float(t[-1] - t[0])
+        wall = float(np.median(walls[name]))
+        loop = float(np.median(loops[name]))
+        out[name] = {
+            "ticks": int(len(t)),
+            "stream_s": span,
+            "wall_s": {
+                "median": wall,
+                "min": float(np.min(walls[name])),
+                "max": float(np.max(walls[name])),
+                "runs": len(walls[name]),
+            },
+            "realtime_factor": span / wall,
+            "loop_s": loop,
+            "loop_realtime_factor": span / loop if loop > 0 else None,
+        }
+    out["startup_s"] = out.pop("startup")["wall_s"]["median"]
+    return out
+
+
+def _resident_bytes():
+    """This process's resident set size from ``/proc/self/statm`` (None where there is no /proc)."""
+    import os
+
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def soak_benchmark(n_ticks=1_000_000, model=None, executions=None, warmup=0.1, trace_memory=True, progress=None,
+                   samples=None):  # fmt: skip
+    """A million ticks through one follower: does memory grow, does latency drift?
+
+    The standard executions (steady, pauses, fast, wander, noisy with sign
+    flips, intent change) are looped back to back with continuous, increasing
+    time stamps through one :class:`~coarm.follower.Follower` that is never
+    reset, as in a long session. Every :meth:`~coarm.follower.Follower.step_into`
+    is timed (wall clock and this thread's CPU time, see :func:`_time_ticks`);
+    the garbage collector stays on. The latency of the first ``warmup``
+    fraction of ticks is compared with that of the last as large a fraction.
+    Memory is measured after a full collection at the end of the first
+    window (the baseline, after warm-up) and at the end: the resident set
+    size (``/proc/self/statm``: covers numba's and NumPy's own allocations
+    too); and the traced Python heap: ``tracemalloc`` runs from the end of
+    the first window to the start of the last one (its bookkeeping makes
+    every allocation several times slower, so the two latency windows are
+    left untraced), and what it traced and is still alive there is the
+    heap's growth over those ticks, its peak the largest transient. The
+    result buffers are allocated and touched before the first tick.
+
+    Parameters
+    ----------
+    n_ticks : int
+    model : Model, optional
+    executions : dict of str to Execution, optional
+    warmup : float
+        Fraction of the ticks before the memory baseline; also the size of
+        the first and last latency windows compared.
+    trace_memory : bool
+        Run ``tracemalloc`` between the latency windows (off: RSS only).
+    progress : callable, optional
+        ``progress(done, total, seconds)`` about every 5 % of the ticks.
+    samples : dict, optional
+        Filled with the raw wall-clock nanoseconds (``"wall"``) and CPU
+        nanoseconds (``"cpu"``) of every tick.
+
+    Returns
+    -------
+    dict
+        ``ticks``, ``stream_s``, ``wall_s``, ``executions_played``;
+        ``tick_us`` (all ticks) with ``cpu_us``; ``first``/``last``
+        {median, p99, p999, max, n} of the first and last windows (wall) and
+        ``first_cpu``/``last_cpu``; ``p99_ratio`` and ``median_ratio``
+        (last / first, wall), ``p99_ratio_cpu``; ``p99_by_decile_us``;
+        ``memory`` {traced_growth_bytes, traced_peak_bytes, traced_ticks,
+        rss_growth_bytes, rss_before_mib, rss_after_mib, tracemalloc};
+        ``gc_collections`` during the run; ``status_ticks`` (ticks per
+        follower status) and ``recognitions``.
+    """
+    import gc
+
+    from .follower import FOLLOWER_STATUS
+
+    _STATUS_INDEX.update({name: i for i, name in enumerate(FOLLOWER_STATUS)})
+    if model is None or executions is None:
+        fitted, standard = controller_inputs()
+        model = fitted if model is None else model
+        executions = standard if executions is None else executions
+    n = int(n_ticks)
+    if n < 10:
+        raise ValueError(f"a soak needs at least 10 ticks, got {n}")
+    follower = model.follower()
+    plan = [(ex.t - ex.t[0]).tolist() for ex in executions.values()]
+    states = [np.ascontiguousarray(ex.states) for ex in executions.values()]
+    periods = [float(ex.t[1] - ex.t[0]) for ex in executions.values()]
+    wall = np.empty(n, np.int64)
+    cpu = np.empty(n, np.int64)
+    updated = np.empty(n, bool)
+    status = np.empty(n, np.int8)
+    for buffer in (wall, cpu, updated, status):
+        buffer.fill(0)  # touch every page now: np.zeros maps them lazily, and RSS would grow as they fill
+    n_warm = min(max(int(round(warmup * n)), 1), n // 2)
+    marks = sorted({n_warm, n - n_warm, n} | {int(round(n * f / 20)) for f in range(1, 20)} - {0})
+    gc_before = [s["collections"] for s in gc.get_stats()]
+    traced = (0, 0)
+    follower.reset()
+    started = time.perf_counter()
+    i = k = played = 0
+    offset = last_time = 0.0
+    baseline = None
+    next_mark = 0
+    while i < n:
+        e = played % len(plan)
+        t = plan[e]
+        upto = marks[next_mark]
+        take = min(len(t) - k, upto - i)
+        i = _time_ticks(follower, t[k : k + take], states[e][k : k + take], wall, cpu, updated, i, offset, status)
+        k += take
+        last_time = t[k - 1] + offset
+        if k == len(t):
+            offset += t[-1] + periods[e]
+            played += 1
+            k = 0
+        if i == upto:
+            next_mark += 1
+            if i == n_warm and baseline is None:
+                gc.collect()
+                baseline = _resident_bytes()
+                if trace_memory:
+                    tracemalloc.start()
+            if i == n - n_warm and trace_memory:
+                gc.collect()
+                traced = tracemalloc.get_traced_memory()
+                tracemalloc.stop()
+            if progress is not None:
+                progress(i, n, time.perf_counter() - started)
+    elapsed = time.perf_counter() - started
+    gc.collect()
+    rss_after = _resident_bytes()
+    gc_after = [s["collections"] for s in gc.get_stats()]
+    first, last = slice(0, n_warm), slice(n - n_warm, n)
+    if samples is not None:
+        samples["wall"], samples["cpu"] = wall, cpu
+    out = {
+        "ticks": n,
+        "stream_s": float(last_time),
+        "wall_s": elapsed,
+        "executions_played": played + k / len(plan[played % len(plan)]),
+        "warmup_ticks": n_warm,
+        "tick_us": _latency_us(wall),
+        "cpu_us": _latency_us(cpu),
+        "first": _latency_us(wall[first]),
+        "last": _latency_us(wall[last]),
+        "first_cpu": _latency_us(cpu[first]),
+        "last_cpu": _latency_us(cpu[last]),
+    }
+    out["p99_ratio"] = out["last"]["p99"] / out["first"]["p99"]
+    out["median_ratio"] = out["last"]["median"] / out["first"]["median"]
+    out["p99_ratio_cpu"] = out["last_cpu"]["p99"] / out["first_cpu"]["p99"]
+    out["p99_by_decile_us"] = [float(np.percentile(part, 99) / 1e3) for part in np.array_split(wall, 10)]
+    rss_before = baseline
+    out["memory"] = {
+        "tracemalloc": bool(trace_memory),
+        "traced_growth_bytes": int(traced[0]) if trace_memory else None,
+        "traced_peak_bytes": int(traced[1]) if trace_memory else None,
+        "traced_ticks": n - 2 * n_warm,
+        "rss_growth_bytes": None if rss_before is None or rss_after is None else int(rss_after - rss_before),
+        "rss_before_mib": None if rss_before is None else rss_before / 2**20,
+        "rss_after_mib": None if rss_after is None else rss_after / 2**20,
+    }
+    out["gc_collections"] = [int(b - a) for a, b in zip(gc_before, gc_after)]
+    out["recognitions"] = int(updated.sum())
+    out["status_ticks"] = {name: int(np.sum(status == s)) for s, name in enumerate(FOLLOWER_STATUS)}
+    return out
+
+
+# -- coarm bench ---------------------------------------------------------------------------------
+
+#: Targets of the issues: (name, path into the results, "<=" or ">=", bound, unit).
+TARGETS = (
+    ("recognition p99 at 1x (#4)", ("recognition_us", "1x", "p99"), "<=", 100.0, "us"),
+    ("recognition p99 at 10x (#4)", ("recognition_us", "10x", "p99"), "<=", 300.0, "us"),
+    ("speed-up vs brute force, w=3, 1x (#4)", ("speedup_vs_bruteforce", "1x_w3", "speedup"), ">=", 10.0, "x"),
+    ("speed-up vs brute force, w=3, 10x (#4)", ("speedup_vs_bruteforce", "10x_w3", "speedup"), ">=", 10.0, "x"),
+    ("DMP speed-up vs movement-primitives (#5)", ("dmp_speedup_vs_movement_primitives",), ">=", 4.0, "x"),
+    ("tick p99, recognition + follower (#6)", ("tick_us", "p99"), "<=", 150.0, "us"),
+    ("coarm follow, steady 22 s stream (#6)", ("follow_realtime", "steady", "realtime_factor"), ">=", 20.0, "x"),
+    ("coarm follow, long stream (#6)", ("follow_realtime", "long", "realtime_factor"), ">=", 20.0, "x"),
+    ("soak: traced heap growth (#7)", ("soak", "memory", "traced_growth_bytes"), "<", 2**20, "B"),
+    ("soak: RSS growth (#7)", ("soak", "memory", "rss_growth_bytes"), "<", 2**20, "B"),
+    ("soak: p99 last / first 10 % (#7)", ("soak", "p99_ratio"), "<=", 1.5, "x"),
+)
+
+
+def _lookup(results, path):
+    value = results
+    for key in path:
+        if not isinstance(value, dict) or key not in value:
+            return None
+        value = value[key]
+    return value
+
+
+def check_targets(results):
+    """The issues' targets against measured results (those measured in this run only).
+
+    Returns
+    -------
+    list of dict
+        ``name``, ``value``, ``op``, ``target``, ``unit`` and ``met`` per target present.
+    """
+    rows = []
+    for name, path, op, bound, unit in TARGETS:
+        value = _lookup(results, path)
+        if value is None:
+            continue
+        met = value <= bound if op == "<=" else value >= bound if op == ">=" else value < bound
+        rows.append({"name": name, "key": ".".join(path), "value": value, "op": op, "target": bound, "unit": unit,
+                     "met": bool(met)})  # fmt: skip
+    return rows
+
+
+def run_benchmarks(scales=(1, 10), quick=False, progress=None, samples=None):
+    """Everything ``coarm bench`` reports, on the built-in peg transfer, as one dict.
+
+    Parameters
+    ----------
+    scales : sequence of int
+        Scales of the database and search benchmarks (1 = paper scale, 10 =
+        :func:`scaled_demonstrations` ``(10)``); the controller benchmarks run
+        at paper scale.
+    quick : bool
+        Seconds instead of minutes (paper scale only, few samples): for tests and CI.
+    progress : callable, optional
+        ``progress(text)`` before each part.
+    samples : dict, optional
+        Filled with raw latency samples (nanoseconds) for :func:`plot_latencies`.
+
+    Returns
+    -------
+    dict
+        ``quick``, ``machine``, ``scales``, ``database_build``, ``tree_shape``,
+        ``recognition_us`` (per scale {median, p99, n, ...}), ``speedup_vs_bruteforce``
+        (``"{scale}x_w{w}"``), ``online_recognition_us`` (+ ``online_recognition``
+        details), ``dmp_step_us``, ``dmp_speedup_vs_movement_primitives`` (+ ``dmp``
+        details), ``tick_us`` (+ ``tick`` details), ``follow_realtime``,
+        ``seconds`` per part and ``targets`` (:func:`check_targets`).
+    """
+    from .database import database_from_demonstrations
+
+    say = progress if progress is not None else (lambda text: None)
+    scales = (1,) if quick else tuple(int(s) for s in scales)
+    samples = {} if samples is None else samples
+    out = {"quick": bool(quick), "machine": machine_info(), "scales": list(scales), "seconds": {}}
+    clock = time.perf_counter
+
+    def part(name, text, fn):
+        say(text)
+        start = clock()
+        value = fn()
+        out["seconds"][name] = round(clock() - start, 3)
+        return value
+
+    out["database_build"] = part("database_build", "database build times and memory",
+                                 lambda: database_build_benchmark(scales=scales, quick=quick))  # fmt: skip
+
+    def shapes():
+        found = {}
+        for key, demos in _configurations(scales, None):
+            shape = tree_shape(database_from_demonstrations(demos))
+            shape.pop("per_level", None)
+            found[key] = shape
+        return found
+
+    out["tree_shape"] = part("tree_shape", "tree shape", shapes)
+    recognition = part("recognition", "hierarchical search latency",
+                       lambda: recognition_benchmark(scales=scales, quick=quick))  # fmt: skip
+    out["recognition_us"] = {
+        key: {**value["recognition_us"], **{k: v for k, v in value.items() if k != "recognition_us"}}
+        for key, value in recognition.items()
+    }
+    out["speedup_vs_bruteforce"] = part("speedup_vs_bruteforce", "brute force vs hierarchical search (w = 3, 5)",
+                                        lambda: speedup_vs_bruteforce(scales=scales, quick=quick))  # fmt: skip
+    dmp = part("dmp", "DMP step vs movement-primitives", lambda: bench_dmp_step(quick=quick))
+    out["dmp_step_us"] = dmp["dmp_step_us"]
+    out["dmp_speedup_vs_movement_primitives"] = dmp["dmp_speedup_vs_movement_primitives"]
+    out["dmp"] = dmp
+    model, executions = part("fit", "fitting the peg-transfer model, simulating the standard executions",
+                             controller_inputs)  # fmt: skip
+    online = part("online_recognition", "online recognizer on the standard executions",
+                  lambda: online_recognition_benchmark(model, executions, quick=quick, samples=samples))  # fmt: skip
+    out["online_recognition_us"] = online["online_recognition_us"]
+    out["online_recognition"] = online
+    tick = part("tick", "recognition + follower per tick (numba, numpy, gc off)",
+                lambda: tick_benchmark(model, executions, quick=quick, samples=samples))  # fmt: skip
+    out["tick_us"] = tick["tick_us"]
+    out["tick"] = tick
+    out["follow_realtime"] = part("follow_realtime", "whole-process coarm follow",
+                                  lambda: follow_realtime_benchmark(model, executions, quick=quick))  # fmt: skip
+    out["targets"] = check_targets(out)
+    return out
+
+
+def run_soak(n_ticks=1_000_000, quick=False, progress=None, samples=None):
+    """``coarm bench --soak``: :func:`soak_benchmark` on the peg transfer, with the machine and targets.
+
+    Parameters
+    ----------
+    n_ticks : int
+    quick : bool
+        20 000 ticks.
+    progress : callable, optional
+        ``progress(text)``, about every 5 %.
+    samples : dict, optional
+        See :func:`soak_benchmark`.
+    """
+    if quick:
+        n_ticks = min(n_ticks, 20_000)
+    out = {"quick": bool(quick), "machine": machine_info()}
+    model, executions = controller_inputs()
+
+    def report(done, total, seconds):
+        if progress is not None:
+            eta = seconds * (total - done) / max(done, 1)
+            progress(f"soak {done}/{total} ticks ({100 * done / total:.0f} %), {seconds:.0f} s, about {eta:.0f} s left")
+
+    out["soak"] = soak_benchmark(n_ticks, model, executions, progress=report, samples=samples)
+    out["targets"] = check_targets(out)
+    return out
+
+
+def _number(value, unit=""):
+    if value is None:
+        return "-"
+    if unit == "B":
+        return f"{value / 1024:.1f} KiB"
+    if abs(value) >= 100:
+        return f"{value:.0f}{unit and ' ' + unit}"
+    return f"{value:.3g}{unit and ' ' + unit}"
+
+
+def format_summary(results):
+    """The printed table: headline numbers, then every target with its verdict.
+
+    Parameters
+    ----------
+    results : dict
+        From :func:`run_benchmarks` or :func:`run_soak`.
+
+    Returns
+    -------
+    str
+    """
+    m = results["machine"]
+    lines = [
+        f"coarm bench{' (quick)' if results.get('quick') else ''}: {m['backend']} backend, "
+        f"{m['cpus_usable']} CPUs, load {m['load_average']}, python {m['python']}, numpy {m['numpy']}, "
+        f"numba {m['numba']}, {m['date']}",
+        "",
+        f"{'measure':<52}{'median':>12}{'p99':>12}   n",
+    ]
+
+    def row(label, stats, unit="us"):
+        if stats:
+            lines.append(f"{label:<52}{_number(stats.get('median'), unit):>12}{_number(stats.get('p99'), unit):>12}"
+                         f"   {stats.get('n', '')}")  # fmt: skip
+
+    for key, b in results.get("database_build", {}).items():
+        lines.append(f"{'database build ' + key + ' (' + str(b['samples']) + ' samples)':<52}"
+                     f"{_number(b['build_s']['median'], 's'):>12}{'max ' + _number(b['build_s']['max'], 's'):>12}"
+                     f"   peak {b['peak_mib']:.1f} MiB")  # fmt: skip
+    for key, r in results.get("recognition_us", {}).items():
+        row(f"hierarchical search {key}", r)
+    for key, r in results.get("speedup_vs_bruteforce", {}).items():
+        lines.append(f"{'speed-up vs brute force ' + key:<52}{_number(r['speedup'], 'x'):>12}"
+                     f"{'':>12}   {r['measured_windows']}/{r['windows']} windows")  # fmt: skip
+    row("online recognizer, answering ticks", results.get("online_recognition_us"))
+    if "dmp_step_us" in results:
+        row("DMP step (one follower)", results["dmp_step_us"])
+        lines.append(f"{'DMP speed-up vs movement-primitives':<52}"
+                     f"{_number(results['dmp_speedup_vs_movement_primitives'], 'x'):>12}")  # fmt: skip
+    tick = results.get("tick")
+    if tick:
+        t = tick["tick_us"]
+        row(f"tick, recognition + follower ({tick['backend']})", t)
+        row("  ... recognition ticks", {"median": t["median_recognition_ticks"], "p99": t["p99_recognition_ticks"],
+                                        "n": t["n_recognition_ticks"]})  # fmt: skip
+        row("  ... CPU time (preemption excluded)", t["cpu_us"])
+        if "tick_us_gc_disabled" in tick:
+            row("  ... garbage collector off", tick["tick_us_gc_disabled"])
+        if "tick_us_numpy" in tick:
+            row("tick, numpy backend", tick["tick_us_numpy"])
+            r = tick["numpy_over_default"]
+            lines.append(f"{'  ... numpy / ' + tick['backend']:<52}{_number(r['median'], 'x'):>12}"
+                         f"{_number(r['p99'], 'x'):>12}")  # fmt: skip
+    follow = results.get("follow_realtime")
+    if follow:
+        for name in ("steady", "long"):
+            f = follow[name]
+            label = f"coarm follow {name} ({f['stream_s']:.0f} s stream)"
+            lines.append(f"{label:<52}{_number(f['wall_s']['median'], 's'):>12}{_number(f['realtime_factor'], 'x'):>12}"
+                         f"   loop {f['loop_realtime_factor']:.0f}x")  # fmt: skip
+        lines.append(f"{'coarm follow start-up (0.05 s stream)':<52}{_number(follow['startup_s'], 's'):>12}")
+    soak = results.get("soak")
+    if soak:
+        row(f"soak, first {soak['warmup_ticks']} ticks", soak["first"])
+        row(f"soak, last {soak['warmup_ticks']} ticks", soak["last"])
+        mem = soak["memory"]
+        lines.append(f"{'soak memory growth (traced, RSS)':<52}{_number(mem['traced_growth_bytes'], 'B'):>12}"
+                     f"{_number(mem['rss_growth_bytes'], 'B'):>12}")  # fmt: skip
+    lines += ["", f"{'target':<52}{'measured':>12}{'target':>14}"]
+    for t in results.get("targets", []):
+        bound = f"{t['op']} {_number(t['target'], t['unit'])}"
+        verdict = "ok" if t["met"] else "MISSED"
+        lines.append(f"{t['name']:<52}{_number(t['value'], t['unit']):>12}  {bound:<14}{verdict}")
+    return "\n".join(lines)
+
+
+def plot_latencies(directory, samples, soak=None):
+    """Latency histograms (and the soak's latency over time) as PNG files in ``directory``.
+
+    Parameters
+    ----------
+    directory : str or os.PathLike
+        Created if missing.
+    samples : dict of str to ndarray
+        Raw nanoseconds per label (from :func:`run_benchmarks`).
+    soak : dict, optional
+        ``{"wall": ns, "cpu": ns}`` of a soak run.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The files written.
+    """
+    from pathlib import Path
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from .io import atomic_path
+
+    folder = Path(directory)
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+
+    def save(fig, name):
+        FigureCanvasAgg(fig)
+        path = folder / name
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+        written.append(path)
+
+    series = {k: np.asarray(v, dtype=float) / 1e3 for k, v in samples.items() if len(v)}
+    panels = [
+        ("recognition + follower per tick", {k: v for k, v in series.items() if k.startswith("tick")}, 150.0),
+        ("online recognizer, answering ticks", {k: v for k, v in series.items() if not k.startswith("tick")}, None),
+    ]
+    panels = [p for p in panels if p[1]]
+    if panels:
+        fig = Figure(figsize=(6.0 * len(panels), 4.5), layout="constrained")
+        for n, (title, group, target) in enumerate(panels):
+            ax = fig.add_subplot(1, len(panels), n + 1)
+            low = max(min(float(v.min()) for v in group.values()), 0.1)
+            high = max(float(v.max()) for v in group.values())
+            bins = np.geomspace(low, high * 1.01, 80)
+            for label, us in group.items():
+                text = f"{label}: median {np.median(us):.0f}, p99 {np.percentile(us, 99):.0f} us (n={len(us)})"
+                ax.hist(us, bins=bins, histtype="step", density=True, label=text)
+            if target is not None:
+                ax.axvline(target, color="k", linestyle="--", linewidth=1, label=f"p99 target {target:.0f} us")
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_xlabel("latency per call (us, wall clock)")
+            ax.set_ylabel("density")
+            ax.set_title(title)
+            ax.legend(fontsize=7)
+        save(fig, "latency.png")
+    if soak is not None:
+        wall = np.asarray(soak["wall"], dtype=float) / 1e3
+        cpu = np.asarray(soak["cpu"], dtype=float) / 1e3
+        chunks = min(200, max(len(wall) // 1000, 1))
+        centre = np.array([np.mean(c) for c in np.array_split(np.arange(len(wall)), chunks)])
+        fig = Figure(figsize=(8.0, 4.0), layout="constrained")
+        ax = fig.add_subplot()
+        for label, us in (("wall p99", wall), ("CPU p99", cpu)):
+            ax.plot(centre, [np.percentile(c, 99) for c in np.array_split(us, chunks)], label=label)
+        ax.plot(centre, [np.median(c) for c in np.array_split(wall, chunks)], label="wall median")
+        ax.set_yscale("log")
+        ax.set_xlabel("tick")
+        ax.set_ylabel("latency (us)")
+        ax.set_title("soak: latency over the run (the middle runs under tracemalloc)")
+        ax.legend(fontsize=8)
+        save(fig, "soak.png")
+    return written

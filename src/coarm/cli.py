@@ -260,7 +260,60 @@ def _json_args(p):
 
 _placeholder("demo", "the whole story on built-in data: demos, fit, run, plots, report", 6, _demo_args)
 _placeholder("evaluate", "scenario metrics, ablations and baselines", 6, _json_args)
-_placeholder("bench", "latency and build-time benchmarks", 4, _json_args)
+
+
+# -- coarm bench ----------------------------------------------------------------------------------
+
+
+def _scales(text):
+    try:
+        scales = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected scales like 1,10, got {text!r}") from None
+    if not scales or min(scales) < 1:
+        raise argparse.ArgumentTypeError(f"scales must be whole numbers >= 1, got {text!r}")
+    return scales
+
+
+def _bench_args(p):
+    p.add_argument("--json", metavar="PATH", help="also write the results as JSON (written atomically)")
+    p.add_argument("--quick", action="store_true", help="seconds instead of minutes (for tests and CI)")
+    p.add_argument("--soak", action="store_true",
+                   help="instead of the benchmarks, the soak run: a million ticks through one follower (minutes)")
+    p.add_argument("--soak-ticks", type=int, default=1_000_000, metavar="N", help="ticks of the soak run")
+    p.add_argument("--plots", metavar="DIR", help="write latency histograms (PNG) into this folder")
+    p.add_argument("--scale", type=_scales, default=(1, 10), metavar="1,10",
+                   help="database and search benchmarks at these multiples of the paper's size (default 1,10)")
+
+
+def _bench_run(args):
+    import json
+
+    from . import bench
+    from .io import atomic_open
+
+    if args.soak and args.soak_ticks < 10:
+        raise CoarmError(f"--soak-ticks must be at least 10, got {args.soak_ticks}")
+    samples, soak_samples = {}, {}
+    say = lambda text: _say("bench", text)  # noqa: E731
+    if args.soak:
+        results = bench.run_soak(args.soak_ticks, quick=args.quick, progress=say, samples=soak_samples)
+    else:
+        results = bench.run_benchmarks(scales=args.scale, quick=args.quick, progress=say, samples=samples)
+    print(bench.format_summary(results), flush=True)
+    if args.json:
+        with atomic_open(args.json, "w") as f:
+            json.dump(results, f, indent=1, allow_nan=False)
+            f.write("\n")
+        _say("bench", f"wrote {args.json}")
+    if args.plots:
+        for path in bench.plot_latencies(args.plots, samples, soak_samples or None):
+            _say("bench", f"wrote {path}")
+    return 0
+
+
+COMMANDS["bench"] = ("latency, build-time, real-time and soak benchmarks on the built-in peg transfer",
+                     _bench_args, _bench_run)  # fmt: skip
 
 
 #: Built-in tasks (coarm.scenarios.SCENARIOS; named here so that building the parser imports nothing heavy).
