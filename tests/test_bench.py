@@ -109,6 +109,7 @@ def test_soak_reports_memory_and_latency_windows(controller):
     assert len(result["p99_by_decile_us"]) == 10
     mem = result["memory"]
     assert mem["tracemalloc"] is True
+    assert result["aligned"] is False and result["last_window"] == [2700, 3000]  # shorter than one cycle
     assert mem["traced_ticks"] == n - 600
     assert isinstance(mem["traced_growth_bytes"], int) and mem["traced_peak_bytes"] >= mem["traced_growth_bytes"]
     assert mem["rss_before_mib"] > 0 and isinstance(mem["rss_growth_bytes"], int)
@@ -127,6 +128,9 @@ def test_soak_loops_executions_without_resetting(controller):
     cut = {name: _truncated(ex, 400) for name, ex in short.items()}
     result = bench.soak_benchmark(1000, model, cut, trace_memory=False)
     assert result["executions_played"] == pytest.approx(2.5)
+    # the last window starts where the first did in the suite's cycle of 800 ticks
+    assert result["suite_cycle_ticks"] == 800
+    assert result["aligned"] is True and result["last_window"] == [800, 900]
     assert result["memory"]["traced_growth_bytes"] is None
     assert result["stream_s"] == pytest.approx(999 / 500.0)
     assert total > 1000 and len(first.t) > 400

@@ -972,7 +972,8 @@ def _execution_inputs(executions, max_ticks=None):
     return out
 
 
-def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disabled=True, samples=None):
+def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disabled=True, samples=None,
+                   numpy_repeats=1):  # fmt: skip
     """Per-tick latency of recognition + follower together (:meth:`~coarm.follower.Follower.step_into`).
 
     Every tick of every standard execution (500 Hz), each execution from a
@@ -980,7 +981,9 @@ def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disab
     in the same process: the default backend (numba where installed) with the
     garbage collector on, as in real use; the NumPy backend (recognition and
     DMPs) with it on; and, when ``gc_disabled``, the default backend with the
-    collector off, which shows what collections cost the tail.
+    collector off, which shows what collections cost the tail. The NumPy
+    backend, some ten times slower, runs in the first ``numpy_repeats``
+    passes only (interleaved with the others there).
 
     Parameters
     ----------
@@ -995,6 +998,8 @@ def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disab
         Also measure with the garbage collector disabled.
     samples : dict, optional
         Filled with the raw wall-clock nanoseconds per variant (for plots).
+    numpy_repeats : int
+        Passes of the NumPy backend.
 
     Returns
     -------
@@ -1004,7 +1009,7 @@ def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disab
         cpu_us {...}, cpu_share, preempted_ticks, gc_collections}, ``backend``; ``tick_us_numpy``
         (the same for NumPy), ``numpy_over_default`` {median, p99} ratios;
         ``tick_us_gc_disabled`` and ``gc_on_over_off`` {median, p99} when asked;
-        ``ticks_per_pass`` and ``repeats``.
+        ``ticks_per_pass``, ``repeats`` and ``numpy_repeats``.
     """
     import gc
 
@@ -1026,15 +1031,17 @@ def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disab
     if gc_disabled:
         variants.append((default, False))
     per_pass = sum(len(t) for t, _ in inputs.values())
-    total = per_pass * repeats
-    wall = {v: np.zeros(total, np.int64) for v in variants}
-    cpu = {v: np.zeros(total, np.int64) for v in variants}
-    updated = {v: np.zeros(total, bool) for v in variants}
+    passes = {v: min(numpy_repeats, repeats) if v[0] == "numpy" and default != "numpy" else repeats for v in variants}
+    wall = {v: np.zeros(per_pass * passes[v], np.int64) for v in variants}
+    cpu = {v: np.zeros(per_pass * passes[v], np.int64) for v in variants}
+    updated = {v: np.zeros(per_pass * passes[v], bool) for v in variants}
     filled = dict.fromkeys(variants, 0)
     collections = dict.fromkeys(variants, 0)
-    for _ in range(repeats):
+    for r in range(repeats):
         for t, states in inputs.values():
             for v in variants:
+                if r >= passes[v]:
+                    continue
                 backend, gc_on = v
                 follower = followers[backend]
                 follower.reset()
@@ -1054,7 +1061,8 @@ def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disab
     if samples is not None:
         for (backend, gc_on), ns in wall.items():
             samples[f"tick, {backend}{'' if gc_on else ', gc off'}"] = ns
-    out = {"tick_us": stats[(default, True)], "backend": default, "ticks_per_pass": per_pass, "repeats": repeats}
+    out = {"tick_us": stats[(default, True)], "backend": default, "ticks_per_pass": per_pass, "repeats": repeats,
+           "numpy_repeats": passes.get(("numpy", True), repeats)}  # fmt: skip
     if ("numpy", True) in stats and default != "numpy":
         slow = stats[("numpy", True)]
         out["tick_us_numpy"] = slow
@@ -1070,14 +1078,15 @@ def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disab
     return out
 
 
-def online_recognition_benchmark(model=None, executions=None, repeats=3, quick=False, samples=None):
+def online_recognition_benchmark(model=None, executions=None, repeats=3, quick=False, samples=None, numpy_repeats=1):
     """Latency of the online recognizer on the ticks that produce a new answer.
 
     :meth:`~coarm.recognition.Recognizer.observe` (resampled window,
     hierarchical search, per-demonstration tracks) timed on every tick of the
     standard executions at 500 Hz; a new answer comes once per database
     sample period (125 Hz on the peg transfer), the other ticks only fill the
-    window. Default backend and NumPy interleaved execution by execution.
+    window. Default backend and NumPy interleaved execution by execution
+    (NumPy, some eighty times slower, in the first ``numpy_repeats`` passes only).
 
     Parameters
     ----------
@@ -1088,6 +1097,8 @@ def online_recognition_benchmark(model=None, executions=None, repeats=3, quick=F
         One pass over the first 600 ticks (1.2 s) of every execution.
     samples : dict, optional
         Filled with the raw nanoseconds of the answering ticks per backend.
+    numpy_repeats : int
+        Passes of the NumPy backend.
 
     Returns
     -------
@@ -1113,14 +1124,17 @@ def online_recognition_benchmark(model=None, executions=None, repeats=3, quick=F
         b: Recognizer(model.database, model.sample_period, model.settings.recognition.replace(backend=b))
         for b in backends
     }
-    total = repeats * sum(len(t) for t, _ in inputs.values())
-    ns = {b: np.zeros(total, np.int64) for b in backends}
-    answered = {b: np.zeros(total, bool) for b in backends}
+    per_pass = sum(len(t) for t, _ in inputs.values())
+    passes = {b: min(numpy_repeats, repeats) if b == "numpy" and default != "numpy" else repeats for b in backends}
+    ns = {b: np.zeros(per_pass * passes[b], np.int64) for b in backends}
+    answered = {b: np.zeros(per_pass * passes[b], bool) for b in backends}
     filled = dict.fromkeys(backends, 0)
     clock = time.perf_counter_ns
-    for _ in range(repeats):
+    for r in range(repeats):
         for t, states in inputs.values():
             for b in backends:
+                if r >= passes[b]:
+                    continue
                 rec = recognizers[b]
                 rec.reset()
                 observe, result = rec.observe, rec.result
@@ -1331,9 +1345,14 @@ def soak_benchmark(n_ticks=1_000_000, model=None, executions=None, warmup=0.1, t
     reset, as in a long session. Every :meth:`~coarm.follower.Follower.step_into`
     is timed (wall clock and this thread's CPU time, see :func:`_time_ticks`);
     the garbage collector stays on. The latency of the first ``warmup``
-    fraction of ticks is compared with that of the last as large a fraction.
-    Memory is measured after a full collection at the end of the first
-    window (the baseline, after warm-up) and at the end: the resident set
+    fraction of ticks is compared with that of a window as long at the end
+    of the run. The executions differ in cost (a pause is cheaper than a fast
+    reach), so the last window starts at the last whole number of suite
+    cycles that leaves room for it: both windows then replay the same
+    executions from the same point (``aligned``; it ends at most one cycle,
+    74 420 ticks on the peg transfer, before the end of the run). Memory is
+    measured after a full collection at the end of the first window (the
+    baseline, after warm-up) and at the end of the run: the resident set
     size (``/proc/self/statm``: covers numba's and NumPy's own allocations
     too); and the traced Python heap: ``tracemalloc`` runs from the end of
     the first window to the start of the last one (its bookkeeping makes
@@ -1364,8 +1383,10 @@ def soak_benchmark(n_ticks=1_000_000, model=None, executions=None, warmup=0.1, t
         ``ticks``, ``stream_s``, ``wall_s``, ``executions_played``;
         ``tick_us`` (all ticks) with ``cpu_us``; ``first``/``last``
         {median, p99, p999, max, n} of the first and last windows (wall) and
-        ``first_cpu``/``last_cpu``; ``p99_ratio`` and ``median_ratio``
-        (last / first, wall), ``p99_ratio_cpu``; ``p99_by_decile_us``;
+        ``first_cpu``/``last_cpu``; ``last_window`` [start, stop) and
+        ``aligned``, ``suite_cycle_ticks``; ``p99_ratio`` and ``median_ratio``
+        (last / first, wall), ``p99_ratio_cpu``; ``p99_by_decile_us`` (the
+        deciles between the windows run under ``tracemalloc``);
         ``memory`` {traced_growth_bytes, traced_peak_bytes, traced_ticks,
         rss_growth_bytes, rss_before_mib, rss_after_mib, tracemalloc};
         ``gc_collections`` during the run; ``status_ticks`` (ticks per
@@ -1394,7 +1415,12 @@ def soak_benchmark(n_ticks=1_000_000, model=None, executions=None, warmup=0.1, t
     for buffer in (wall, cpu, updated, status):
         buffer.fill(0)  # touch every page now: np.zeros maps them lazily, and RSS would grow as they fill
     n_warm = min(max(int(round(warmup * n)), 1), n // 2)
-    marks = sorted({n_warm, n - n_warm, n} | {int(round(n * f / 20)) for f in range(1, 20)} - {0})
+    cycle = sum(len(t) for t in plan)
+    last_start = (n - n_warm) // cycle * cycle
+    aligned = last_start >= n_warm
+    if not aligned:
+        last_start = n - n_warm
+    marks = sorted({n_warm, last_start, n} | {int(round(n * f / 20)) for f in range(1, 20)} - {0})
     gc_before = [s["collections"] for s in gc.get_stats()]
     traced = (0, 0)
     follower.reset()
@@ -1422,7 +1448,7 @@ def soak_benchmark(n_ticks=1_000_000, model=None, executions=None, warmup=0.1, t
                 baseline = _resident_bytes()
                 if trace_memory:
                     tracemalloc.start()
-            if i == n - n_warm and trace_memory:
+            if i == last_start and trace_memory:
                 gc.collect()
                 traced = tracemalloc.get_traced_memory()
                 tracemalloc.stop()
@@ -1432,7 +1458,7 @@ def soak_benchmark(n_ticks=1_000_000, model=None, executions=None, warmup=0.1, t
     gc.collect()
     rss_after = _resident_bytes()
     gc_after = [s["collections"] for s in gc.get_stats()]
-    first, last = slice(0, n_warm), slice(n - n_warm, n)
+    first, last = slice(0, n_warm), slice(last_start, last_start + n_warm)
     if samples is not None:
         samples["wall"], samples["cpu"] = wall, cpu
     out = {
@@ -1447,6 +1473,9 @@ def soak_benchmark(n_ticks=1_000_000, model=None, executions=None, warmup=0.1, t
         "last": _latency_us(wall[last]),
         "first_cpu": _latency_us(cpu[first]),
         "last_cpu": _latency_us(cpu[last]),
+        "last_window": [last_start, last_start + n_warm],
+        "aligned": bool(aligned),
+        "suite_cycle_ticks": cycle,
     }
     out["p99_ratio"] = out["last"]["p99"] / out["first"]["p99"]
     out["median_ratio"] = out["last"]["median"] / out["first"]["median"]
@@ -1457,7 +1486,7 @@ def soak_benchmark(n_ticks=1_000_000, model=None, executions=None, warmup=0.1, t
         "tracemalloc": bool(trace_memory),
         "traced_growth_bytes": int(traced[0]) if trace_memory else None,
         "traced_peak_bytes": int(traced[1]) if trace_memory else None,
-        "traced_ticks": n - 2 * n_warm,
+        "traced_ticks": last_start - n_warm,
         "rss_growth_bytes": None if rss_before is None or rss_after is None else int(rss_after - rss_before),
         "rss_before_mib": None if rss_before is None else rss_before / 2**20,
         "rss_after_mib": None if rss_after is None else rss_after / 2**20,
@@ -1698,7 +1727,8 @@ def format_summary(results):
     soak = results.get("soak")
     if soak:
         row(f"soak, first {soak['warmup_ticks']} ticks", soak["first"])
-        row(f"soak, last {soak['warmup_ticks']} ticks", soak["last"])
+        a, b = soak["last_window"]
+        row(f"soak, ticks {a}-{b}{' (same executions)' if soak['aligned'] else ''}", soak["last"])
         mem = soak["memory"]
         lines.append(f"{'soak memory growth (traced, RSS)':<52}{_number(mem['traced_growth_bytes'], 'B'):>12}"
                      f"{_number(mem['rss_growth_bytes'], 'B'):>12}")  # fmt: skip
