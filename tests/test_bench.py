@@ -61,7 +61,9 @@ HEADLINE = [
     "follow_realtime.steady.realtime_factor",
     "follow_realtime.long.wall_s.median",
     "follow_realtime.long.realtime_factor",
+    "follow_realtime.steady.cpu_realtime_factor",
     "follow_realtime.startup_s",
+    "follow_realtime.startup_cpu_s",
     "machine.cpu_count",
 ]
 
@@ -91,13 +93,17 @@ def test_quick_bench_writes_every_key_as_finite_json(tmp_path, capsys):
     assert all(isinstance(t["met"], bool) for t in targets.values())
     printed = capsys.readouterr().out
     assert "tick p99, recognition + follower" in printed and "measured" in printed
-    assert (plots / "latency.png").stat().st_size > 1000
+    assert (plots / "latency-tick.png").stat().st_size > 1000
+    assert (plots / "latency-online-recognition.png").stat().st_size > 1000
 
 
-def test_soak_reports_memory_and_latency_windows(controller):
+def test_soak_reports_memory_and_latency_windows(controller, tmp_path):
     model, executions = controller
     n = 3000
-    result = bench.soak_benchmark(n, model, executions, warmup=0.1)
+    windows = {}
+    result = bench.soak_benchmark(n, model, executions, warmup=0.1, samples=windows)
+    assert [len(v) for v in windows.values()] == [300, 300]
+    assert [p.name for p in bench.plot_latencies(tmp_path, {}, windows)] == ["latency-soak.png"]
     assert result["ticks"] == n
     assert result["warmup_ticks"] == 300
     assert result["first"]["n"] == result["last"]["n"] == 300

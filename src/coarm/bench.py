@@ -1211,9 +1211,15 @@ _REAL_TIME = None
 
 
 def _follow_command(model_path, stream_path, out_path):
-    """``python -m coarm follow`` in a fresh process, with this coarm importable; (wall s, loop s)."""
+    """``python -m coarm follow`` in a fresh process, with this coarm importable; (wall s, CPU s, loop s).
+
+    The CPU seconds (user + system, from ``getrusage(RUSAGE_CHILDREN)``) are
+    what the process would take with a core to itself: on a shared machine
+    the wall time also holds the time other processes had the CPU.
+    """
     import os
     import re
+    import resource
     import subprocess
     import sys
     from pathlib import Path
@@ -1225,13 +1231,16 @@ def _follow_command(model_path, stream_path, out_path):
     package_root = str(Path(__file__).resolve().parents[1])
     env["PYTHONPATH"] = os.pathsep.join([package_root, *filter(None, [env.get("PYTHONPATH")])])
     command = [sys.executable, "-m", "coarm", "follow", str(model_path), str(stream_path), "-o", str(out_path)]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     done = subprocess.run(command, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode != 0:
         raise RuntimeError(f"coarm follow failed ({done.returncode}): {done.stderr.strip()}")
     found = _REAL_TIME.search(done.stderr)
-    return wall, float(found.group(1)) if found else math.nan
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, float(found.group(1)) if found else math.nan
 
 
 def follow_realtime_benchmark(model=None, executions=None, runs=3, long_duration=60.0, quick=False):
@@ -1262,8 +1271,10 @@ def follow_realtime_benchmark(model=None, executions=None, runs=3, long_duration
     dict
         Per stream: ``ticks``, ``stream_s``, ``wall_s`` {median, min, max,
         runs}, ``realtime_factor`` (stream seconds / median wall seconds),
-        ``loop_s`` (the follow command's own tick-loop time, median) and
-        ``loop_realtime_factor``; and ``startup_s`` (median wall time of the
+        ``cpu_s`` and ``cpu_realtime_factor`` (the same from the process's
+        CPU time: what it takes with a core to itself), ``loop_s`` (the follow
+        command's own tick-loop time, median) and ``loop_realtime_factor``;
+        and ``startup_s``, ``startup_cpu_s`` (median wall and CPU time of the
         ``startup`` stream).
     """
     import tempfile
@@ -1296,11 +1307,13 @@ def follow_realtime_benchmark(model=None, executions=None, runs=3, long_duration
             write_leader_stream_csv(paths[name], t, states, leaders)
         _follow_command(model_path, paths["steady"], folder / "warm-up.csv")
         walls = {name: [] for name in streams}
+        cpus = {name: [] for name in streams}
         loops = {name: [] for name in streams}
         for _ in range(runs):
             for name in streams:
-                wall, loop = _follow_command(model_path, paths[name], folder / f"{name}-out.csv")
+                wall, cpu, loop = _follow_command(model_path, paths[name], folder / f"{name}-out.csv")
                 walls[name].append(wall)
+                cpus[name].append(cpu)
                 loops[name].append(loop)
     out = {}
     for name, (t, _) in streams.items():
@@ -1317,10 +1330,14 @@ def follow_realtime_benchmark(model=None, executions=None, runs=3, long_duration
                 "runs": len(walls[name]),
             },
             "realtime_factor": span / wall,
+            "cpu_s": float(np.median(cpus[name])),
+            "cpu_realtime_factor": span / float(np.median(cpus[name])),
             "loop_s": loop,
             "loop_realtime_factor": span / loop if loop > 0 else None,
         }
-    out["startup_s"] = out.pop("startup")["wall_s"]["median"]
+    startup = out.pop("startup")
+    out["startup_s"] = startup["wall_s"]["median"]
+    out["startup_cpu_s"] = startup["cpu_s"]
     return out
 
 
@@ -1374,8 +1391,8 @@ def soak_benchmark(n_ticks=1_000_000, model=None, executions=None, warmup=0.1, t
     progress : callable, optional
         ``progress(done, total, seconds)`` about every 5 % of the ticks.
     samples : dict, optional
-        Filled with the raw wall-clock nanoseconds (``"wall"``) and CPU
-        nanoseconds (``"cpu"``) of every tick.
+        Filled with the wall-clock nanoseconds of the ticks of the first and
+        the last window (keys naming the windows).
 
     Returns
     -------
@@ -1460,7 +1477,8 @@ def soak_benchmark(n_ticks=1_000_000, model=None, executions=None, warmup=0.1, t
     gc_after = [s["collections"] for s in gc.get_stats()]
     first, last = slice(0, n_warm), slice(last_start, last_start + n_warm)
     if samples is not None:
-        samples["wall"], samples["cpu"] = wall, cpu
+        samples[f"first {n_warm} ticks"] = wall[first]
+        samples[f"ticks {last_start}-{last_start + n_warm}"] = wall[last]
     out = {
         "ticks": n,
         "stream_s": float(last_time),
@@ -1721,9 +1739,11 @@ def format_summary(results):
         for name in ("steady", "long"):
             f = follow[name]
             label = f"coarm follow {name} ({f['stream_s']:.0f} s stream)"
-            lines.append(f"{label:<52}{_number(f['wall_s']['median'], 's'):>12}{_number(f['realtime_factor'], 'x'):>12}"
-                         f"   loop {f['loop_realtime_factor']:.0f}x")  # fmt: skip
-        lines.append(f"{'coarm follow start-up (0.05 s stream)':<52}{_number(follow['startup_s'], 's'):>12}")
+            cpu = f"CPU {f['cpu_s']:.2f} s = {f['cpu_realtime_factor']:.0f}x, loop {f['loop_realtime_factor']:.0f}x"
+            lines.append(f"{label:<52}{_number(f['wall_s']['median'], 's'):>12}"
+                         f"{_number(f['realtime_factor'], 'x'):>12}   {cpu}")  # fmt: skip
+        lines.append(f"{'coarm follow start-up (0.05 s stream)':<52}{_number(follow['startup_s'], 's'):>12}"
+                     f"{'':>12}   CPU {follow['startup_cpu_s']:.2f} s")  # fmt: skip
     soak = results.get("soak")
     if soak:
         row(f"soak, first {soak['warmup_ticks']} ticks", soak["first"])
@@ -1741,16 +1761,20 @@ def format_summary(results):
 
 
 def plot_latencies(directory, samples, soak=None):
-    """Latency histograms (and the soak's latency over time) as PNG files in ``directory``.
+    """Latency figures (:func:`coarm.plots.plot_latency`) as PNG files in ``directory``.
 
     Parameters
     ----------
     directory : str or os.PathLike
         Created if missing.
     samples : dict of str to ndarray
-        Raw nanoseconds per label (from :func:`run_benchmarks`).
-    soak : dict, optional
-        ``{"wall": ns, "cpu": ns}`` of a soak run.
+        Raw nanoseconds per label, from :func:`run_benchmarks`: the per-tick
+        variants (labels starting with ``"tick"``) go to ``latency-tick.png``
+        with the 150 us budget, the online recognizer's answering ticks to
+        ``latency-online-recognition.png``.
+    soak : dict of str to ndarray, optional
+        From :func:`soak_benchmark`: its first and last windows, to
+        ``latency-soak.png``.
 
     Returns
     -------
@@ -1759,61 +1783,22 @@ def plot_latencies(directory, samples, soak=None):
     """
     from pathlib import Path
 
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    from .io import atomic_path
+    from .plots import plot_latency
 
     folder = Path(directory)
     folder.mkdir(parents=True, exist_ok=True)
+    seconds = {k: np.asarray(v, dtype=float) * 1e-9 for k, v in samples.items() if len(v)}
+    figures = [
+        ("latency-tick.png", {k: v for k, v in seconds.items() if k.startswith("tick")}, 150.0,
+         "Recognition + follower per tick (Follower.step_into), standard executions at 500 Hz"),
+        ("latency-online-recognition.png", {k: v for k, v in seconds.items() if not k.startswith("tick")}, None,
+         "Online recognizer on the ticks that produce a new answer (Recognizer.observe)"),
+    ]  # fmt: skip
+    if soak:
+        figures.append(("latency-soak.png", {k: np.asarray(v, dtype=float) * 1e-9 for k, v in soak.items()}, 150.0,
+                        "Soak: the first and the last window of ticks through one follower"))  # fmt: skip
     written = []
-
-    def save(fig, name):
-        FigureCanvasAgg(fig)
-        path = folder / name
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=110, format="png")
-        written.append(path)
-
-    series = {k: np.asarray(v, dtype=float) / 1e3 for k, v in samples.items() if len(v)}
-    panels = [
-        ("recognition + follower per tick", {k: v for k, v in series.items() if k.startswith("tick")}, 150.0),
-        ("online recognizer, answering ticks", {k: v for k, v in series.items() if not k.startswith("tick")}, None),
-    ]
-    panels = [p for p in panels if p[1]]
-    if panels:
-        fig = Figure(figsize=(6.0 * len(panels), 4.5), layout="constrained")
-        for n, (title, group, target) in enumerate(panels):
-            ax = fig.add_subplot(1, len(panels), n + 1)
-            low = max(min(float(v.min()) for v in group.values()), 0.1)
-            high = max(float(v.max()) for v in group.values())
-            bins = np.geomspace(low, high * 1.01, 80)
-            for label, us in group.items():
-                text = f"{label}: median {np.median(us):.0f}, p99 {np.percentile(us, 99):.0f} us (n={len(us)})"
-                ax.hist(us, bins=bins, histtype="step", density=True, label=text)
-            if target is not None:
-                ax.axvline(target, color="k", linestyle="--", linewidth=1, label=f"p99 target {target:.0f} us")
-            ax.set_xscale("log")
-            ax.set_yscale("log")
-            ax.set_xlabel("latency per call (us, wall clock)")
-            ax.set_ylabel("density")
-            ax.set_title(title)
-            ax.legend(fontsize=7)
-        save(fig, "latency.png")
-    if soak is not None:
-        wall = np.asarray(soak["wall"], dtype=float) / 1e3
-        cpu = np.asarray(soak["cpu"], dtype=float) / 1e3
-        chunks = min(200, max(len(wall) // 1000, 1))
-        centre = np.array([np.mean(c) for c in np.array_split(np.arange(len(wall)), chunks)])
-        fig = Figure(figsize=(8.0, 4.0), layout="constrained")
-        ax = fig.add_subplot()
-        for label, us in (("wall p99", wall), ("CPU p99", cpu)):
-            ax.plot(centre, [np.percentile(c, 99) for c in np.array_split(us, chunks)], label=label)
-        ax.plot(centre, [np.median(c) for c in np.array_split(wall, chunks)], label="wall median")
-        ax.set_yscale("log")
-        ax.set_xlabel("tick")
-        ax.set_ylabel("latency (us)")
-        ax.set_title("soak: latency over the run (the middle runs under tracemalloc)")
-        ax.legend(fontsize=8)
-        save(fig, "soak.png")
+    for name, group, limit, title in figures:
+        if group:
+            written.append(Path(plot_latency(group, folder / name, limit_us=limit, title=title)))
     return written
