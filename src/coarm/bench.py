@@ -27,6 +27,22 @@ Follower DMPs:
   orientation, grasper) for every available backend, against the
   ``movement-primitives`` CartesianDMP step (a test-only dependency; reported
   as ``None`` where it is not installed).
+
+The whole controller, on the peg transfer's standard executions at 500 Hz
+(:func:`controller_inputs`):
+
+* :func:`online_recognition_benchmark` -- :meth:`Recognizer.observe
+  <coarm.recognition.Recognizer.observe>` on the ticks that produce an answer.
+* :func:`tick_benchmark` -- :meth:`Follower.step_into
+  <coarm.follower.Follower.step_into>` (recognition + follower), numba and
+  NumPy backends interleaved, garbage collector on and off, wall clock and
+  CPU time per tick (the CPU time tells preemption by other processes apart).
+* :func:`follow_realtime_benchmark` -- whole-process ``coarm follow`` against
+  the stream's duration.
+* :func:`soak_benchmark` -- a million ticks through one follower: memory
+  growth and latency drift.
+* :func:`run_benchmarks`, :func:`run_soak`, :func:`check_targets`,
+  :func:`format_summary`, :func:`plot_latencies` -- ``coarm bench``.
 """
 
 from __future__ import annotations
