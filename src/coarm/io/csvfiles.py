@@ -498,10 +498,25 @@ def write_follower_output_csv(path, columns, numbers, demo_labels):
         The recognized demonstration per tick.
     """
     demo_at = columns.index("demo")
+    n = len(columns) - 1
+    # one format template per row and each label quoted once: several times faster than a cell loop
+    before = ",".join(["%.10g"] * demo_at)
+    after = ",".join(["%.10g"] * (n - demo_at))
+    quoted = {}
     with atomic_open(path, "w", newline="") as f:
         w = csv.writer(f, lineterminator="\n")
         w.writerow(columns)
-        for row, label in zip(numbers, demo_labels):
-            cells = [f"{x:.10g}" for x in row]
-            cells.insert(demo_at, label)
-            w.writerow(cells)
+        lines = []
+        for row, label in zip(np.asarray(numbers, dtype=float).tolist(), demo_labels):
+            if label not in quoted:
+                buffer = io.StringIO()
+                csv.writer(buffer, lineterminator="").writerow([label])
+                quoted[label] = buffer.getvalue()
+            head = before % tuple(row[:demo_at])
+            tail = after % tuple(row[demo_at:])
+            lines.append(f"{head},{quoted[label]},{tail}" if tail else f"{head},{quoted[label]}")
+            if len(lines) >= 4096:
+                f.write("\n".join(lines) + "\n")
+                lines.clear()
+        if lines:
+            f.write("\n".join(lines) + "\n")
