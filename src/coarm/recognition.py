@@ -1441,10 +1441,10 @@ class Recognizer:
             return r
         dt = self.observations.grid_time - self._last_grid if self._last_grid > -math.inf else self.period
         self._last_grid = self.observations.grid_time
-        self._update(self.observations.window(), min(dt, self.settings.max_gap))
+        self._update(self.observations.window(), min(dt, self.settings.max_gap), dt)
         return r
 
-    def _update(self, window, dt):
+    def _update(self, window, dt, elapsed):
         s = self.settings
         res = self.search.search(window, copy=False)
         y = window[-1]
@@ -1470,7 +1470,8 @@ class Recognizer:
         r = self.result
         r.switched = best != self._demo and r.updates > 0
         r.jumped = bool(self._jumped[best])
-        self._clock += dt
+        # the tempo is demonstration seconds per wall second: its clock runs unclamped across gaps
+        self._clock += elapsed
         if r.switched or r.jumped or self._sample[best] < 0:
             self._tempo.restart()
         elif self._var[best] < math.inf:
