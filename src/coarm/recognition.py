@@ -1440,8 +1440,8 @@ class Recognizer:
         if new == 0 or not self.observations.ready:
             return r
         dt = self.observations.grid_time - self._last_grid if self._last_grid > -math.inf else self.period
-        self._last_grid = self.observations.grid_time
-        self._update(self.observations.window(), min(dt, self.settings.max_gap), dt)
+        if self._update(self.observations.window(), min(dt, self.settings.max_gap), dt):
+            self._last_grid = self.observations.grid_time
         return r
 
     def _update(self, window, dt, elapsed):
@@ -1462,12 +1462,24 @@ class Recognizer:
                 res.kept, res.kept_scores, *self._args, y, *self._geometry, self._t, self._blind, self._v,
                 self._rate, dt, *self._params, self._demo, *outputs,
             )  # fmt: skip
+        r = self.result
+        nearest = float(self._summary[2])
+        if nearest > s.unknown_distance and r.updates > 0:
+            # far from every demonstration the pose is no evidence about which one is under way or
+            # when: keep the tracks and the tempo as they were, as through missing samples, so the
+            # memory of the task survives (the tracks move on from there when the leader is back)
+            r.updated = True
+            r.status = UNKNOWN
+            r.distance = float(self._near[self._demo])
+            r.nearest = nearest
+            r.sequence[:] = res.sequence
+            r.score = res.score
+            return False
         # the new tracks become the current ones (swap buffers rather than copy)
         self._t, self._t_new = self._t_new, self._t
         self._blind, self._blind_new = self._blind_new, self._blind
         self._v, self._v_new = self._v_new, self._v
-        best, runner, nearest = int(self._summary[0]), int(self._summary[1]), float(self._summary[2])
-        r = self.result
+        best, runner = int(self._summary[0]), int(self._summary[1])
         r.switched = best != self._demo and r.updates > 0
         r.jumped = bool(self._jumped[best])
         # the tempo is demonstration seconds per wall second: its clock runs unclamped across gaps
@@ -1499,3 +1511,4 @@ class Recognizer:
         r.sequence[:] = res.sequence
         r.score = res.score
         r.status = TRACKING if nearest <= s.unknown_distance else UNKNOWN
+        return True
