@@ -328,9 +328,15 @@ class Follower:
         if not t > self._t:
             self.backward_ticks += self._t > -math.inf
             return
-        dt = t - self._t if self._t > -math.inf else 0.0
-        self._t = t
         s = self.settings
+        dt = t - self._t if self._t > -math.inf else 0.0
+        if dt > s.missing_timeout:
+            # no tick at all for longer than a missing sample is bridged: the follower has stood at its
+            # last command all along, so it starts again from rest instead of covering the gap in one step
+            self._rate = 0.0
+            self._nu = NU_HALTED
+            dt = 0.0
+        self._t = t
         rec = self.recognizer.observe(t, leader_state)
         if self.recognizer.observations.last_time == t:
             self._t_valid = t
