@@ -292,6 +292,7 @@ class Follower:
         self._status = STARTING
         self._started = False
         self._held_phase = 0.0
+        self._leader_phase = 0.0
         self.backward_ticks = 0
         self._read_out()
 
@@ -454,12 +455,8 @@ class Follower:
             self.dmp.read_pose(self._pose)
             self.dmp.read_velocity(self._velocity)
             self._scalars[:] = self.dmp.scalars
-            if not hasattr(self, "_leader_phase"):
-                self._leader_phase = 0.0
             return
         # the ablation: the demonstrated pose at the leader's phase, no dynamics in between
-        if not hasattr(self, "_leader_phase"):
-            self._leader_phase = 0.0
         j = self.dmp.demo if self._status == STARTING else self.recognizer.result.demo
         lin, _, q, _ = self.model.dmps.demonstrated(j, self._held_phase)
         self._pose[:, :3] = lin[0, : 3 * self.n_followers].reshape(-1, 3)
