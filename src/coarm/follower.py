@@ -293,6 +293,7 @@ class Follower:
         self._started = False
         self._held_phase = 0.0
         self._leader_phase = 0.0
+        self._last_step = [0.0, 0.0, 0.0]
         self.backward_ticks = 0
         self._read_out()
 
@@ -394,6 +395,14 @@ class Follower:
         else:
             rate = target
         rate = min(rate, self._rate_limit(lin, ang))
+        # the DMP step moves at the path speed of its end (semi-implicit Euler): allow for the growth of
+        # the path speed over this step, extrapolated along the path from the last step
+        last = self._last_step  # [path speeds lin, ang at its start, demonstration seconds it travelled]
+        d_lin, d_ang = lin - last[0], ang - last[1]
+        if last[2] > 1e-9 and (d_lin > 0.0 or d_ang > 0.0):
+            grow = rate * dt / last[2]
+            rate = min(rate, self._rate_limit(lin + max(d_lin, 0.0) * grow, ang + max(d_ang, 0.0) * grow))
+        last[0], last[1], last[2] = lin, ang, rate * dt
         self._rate = rate
         if s.synthesis == "dmp":
             self._nu = 1.0 / rate if rate > 1.0 / NU_HALTED else NU_HALTED
@@ -443,6 +452,7 @@ class Follower:
             self.model.dmps, j, self._pose, rec.time, self.settings.projection_window
         )
         self.dmp.switch(j, progress)
+        self._last_step[2] = 0.0  # another path: no growth to extrapolate from
         self._leader_phase = rec.phase
 
     def _phase_out(self):
