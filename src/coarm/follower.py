@@ -120,7 +120,10 @@ def speed_factor(delta_delta, nu_min=0.1, k_negative=40.0, k_positive=1000.0):
     if np.ndim(delta_delta) == 0:
         dd = float(delta_delta)
         if dd > 0.0:
-            return math.exp(k_positive * dd) if k_positive * dd < 700.0 else math.inf
+            try:
+                return math.exp(k_positive * dd)
+            except OverflowError:  # where the array version overflows to inf too
+                return math.inf
         return math.exp(k_negative * dd + math.log1p(-nu_min)) + nu_min if nu_min < 1.0 else 1.0
     dd = np.asarray(delta_delta, dtype=float)
     with np.errstate(over="ignore"):
