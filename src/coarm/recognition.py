@@ -1142,17 +1142,18 @@ def _track_kernel(
             out_var[d] = np.inf
         if out_v[d] > top:
             top = out_v[d]
-    best = current
     nearest = np.inf
     for d in range(n_demos):
         if top > -np.inf:
             out_v[d] -= top
         if out_v[d] < 2.0 * jump:
             out_v[d] = 2.0 * jump
-        if out_v[d] > out_v[best]:
-            best = d
         if out_near[d] < nearest:
             nearest = out_near[d]
+    best = current  # only once every score is final: comparing with one not yet shifted broke ties
+    for d in range(n_demos):
+        if out_v[d] > out_v[best]:
+            best = d
     runner = -1
     for d in range(n_demos):
         if d != best and (runner < 0 or out_v[d] > out_v[runner]):
