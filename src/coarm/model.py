@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 
 from . import __version__
 from .database import DatabaseSettings, HierarchicalDatabase, database_from_demonstrations
 from .demonstrations import Task
-from .dmp import DMPSettings, FollowerDMPs, fit_follower_dmps
+from .dmp import DMPSettings, FollowerDMPs, basis_count, basis_width, fit_follower_dmps
 from .errors import ModelFileError, SettingsError
 from .follower import Follower, FollowerSettings
 from .io import read_npz, write_npz
@@ -149,6 +150,23 @@ class Model:
             raise ModelFileError("the database's and the DMPs' demonstration durations differ")
         if not (self.sample_period > 0 and np.isfinite(self.sample_period)):
             raise ModelFileError(f"sample period {self.sample_period!r} is not a positive number")
+        # the DMPs' gains and basis functions follow from the fit settings: a file whose values do not
+        # (e.g. a corrupted width, which sizes the integrator's buffers) would make the integrator fail
+        ds = self.settings.dmp
+        if not all(math.isclose(a, b, rel_tol=1e-9) for a, b in ((dm.alpha_z, ds.alpha_z), (dm.beta_z, ds.beta_z))):
+            raise ModelFileError(
+                f"the DMPs' gains (alpha_z {dm.alpha_z:g}, beta_z {dm.beta_z:g}) are not those of the settings"
+                f" ({ds.alpha_z:g}, {ds.beta_z:g})"
+            )
+        for j, tau in enumerate(dm.duration):
+            n = int(dm.basis_offset[j + 1] - dm.basis_offset[j])
+            if n != basis_count(float(tau), ds) or not math.isclose(
+                dm.basis_width[j], basis_width(n, ds.basis_overlap), rel_tol=1e-9
+            ):
+                raise ModelFileError(
+                    f"demo {j}: the DMPs' {n} basis functions of width {dm.basis_width[j]:g} are not those the"
+                    " settings give"
+                )
 
     def __repr__(self):
         return (
