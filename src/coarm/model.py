@@ -270,9 +270,12 @@ class Model:
         except (ValueError, KeyError, TypeError, SettingsError) as e:
             raise ModelFileError(f"{source}: damaged model header or settings ({e})") from None
         try:
-            database = HierarchicalDatabase.from_arrays(arrays)
-            dmps = FollowerDMPs.from_arrays(arrays)
-            return cls(task, labels, period, database, dmps, settings)
+            # the checks refuse what is out of range; huge numbers must not also warn on the way (a second
+            # line on the user's stderr)
+            with np.errstate(all="ignore"):
+                database = HierarchicalDatabase.from_arrays(arrays)
+                dmps = FollowerDMPs.from_arrays(arrays)
+                return cls(task, labels, period, database, dmps, settings)
         except ModelFileError as e:
             raise ModelFileError(f"{source}: {e}") from None
 
