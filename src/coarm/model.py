@@ -31,6 +31,12 @@ MODEL_FORMAT = "coarm-model"
 #: Version of the archive layout; a loader refuses other versions.
 FORMAT_VERSION = 1
 
+#: Largest magnitude of any number in a model file: beyond it a number is damage. Metres, seconds,
+#: radians and their rates are far below, and so are the DMPs' forcing weights, the largest numbers a
+#: fit writes (they grow with tau^2: 4e8 on the 2-minute JIGSAWS trials, ~1e11 for an hour-long
+#: demonstration). Below it, squares and products on the control path cannot overflow.
+LARGEST = 1e15
+
 _SECTIONS = {
     "database": DatabaseSettings,
     "recognition": RecognitionSettings,
@@ -269,6 +275,13 @@ class Model:
             raise
         except (ValueError, KeyError, TypeError, SettingsError) as e:
             raise ModelFileError(f"{source}: damaged model header or settings ({e})") from None
+        for key in sorted(arrays):
+            value = arrays[key]
+            if value.dtype.kind == "f" and value.size:
+                with np.errstate(invalid="ignore"):
+                    huge = np.isfinite(value) & (np.abs(value) > LARGEST)
+                if huge.any():
+                    raise ModelFileError(f"{source}: array {key} holds {float(value[huge][0])!r}, beyond {LARGEST:g}")
         try:
             # the checks refuse what is out of range; huge numbers must not also warn on the way (a second
             # line on the user's stderr)
