@@ -164,6 +164,11 @@ class Model:
                 f"the DMPs' gains (alpha_z {dm.alpha_z:g}, beta_z {dm.beta_z:g}) are not those of the settings"
                 f" ({ds.alpha_z:g}, {ds.beta_z:g})"
             )
+        # ... and each goal is its demonstration's last follower sample (an altered goal is a jump)
+        last = dm.sample_value[dm.sample_offset[1:] - 1]
+        if not np.array_equal(dm.goal, last):
+            j = int(np.flatnonzero(np.any(dm.goal != last, axis=1))[0])
+            raise ModelFileError(f"demo {j}: the DMPs' goal is not the demonstration's last follower sample")
         for j, tau in enumerate(dm.duration):
             n = int(dm.basis_offset[j + 1] - dm.basis_offset[j])
             if n != basis_count(float(tau), ds) or not math.isclose(
