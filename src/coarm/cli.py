@@ -8,6 +8,7 @@ Every command is a thin layer over the library: parse, call, report. A
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from . import __version__
@@ -317,7 +318,14 @@ def main(argv=None):
         return EXIT_USAGE
     run = COMMANDS[args.command][2]
     try:
-        return int(run(args) or 0)
+        status = int(run(args) or 0)
+        sys.stdout.flush()  # a reader that went away shows here, not in Python's flush at exit
+        return status
+    except BrokenPipeError:
+        # `coarm inspect MODEL | head`: the reader stopped reading; nothing to report. Point stdout
+        # at devnull so that the flush at exit does not fail again (the recipe of Python's docs).
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_ERROR
     except CoarmError as e:
         if args.debug:
             raise
