@@ -1,0 +1,311 @@
+"""The command line contract (DESIGN §5): coarm fit / follow / inspect.
+
+Good input: exit 0, the output files, the output columns exactly as DESIGN §3
+says. Bad input: a non-zero exit, one line on stderr naming file, line and
+column, no traceback (``--debug`` shows one), no output file. Most cases run
+``coarm.cli.main`` in-process (an exception escaping it fails the test just
+as a traceback would); a few run ``python -m coarm`` in a subprocess to check
+the real entry point.
+"""
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coarm import cli
+from coarm.geometry import POSE_CHANNELS
+from coarm.io import read_leader_stream, write_leader_stream_csv
+from coarm.model import load
+from test_bad_input import REPO, assert_fails_cleanly, demos_file, run_coarm, set_cell, synthetic_set, write_lines
+
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
+
+FOLLOWER_COLUMNS = ["t", *[f"follower.{c}" for c in POSE_CHANNELS], "follower.grasper", "demo", "phase",
+                    "leader_phase", "nu"]  # fmt: skip
+LENGTHS = (40, 44, 42)
+
+
+def main(capsys, *args):
+    """Run ``coarm ARGS`` in-process: (exit status, stdout, stderr lines)."""
+    capsys.readouterr()
+    status = cli.main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return status, out, err.strip().splitlines()
+
+
+def assert_error(status, err, *outputs):
+    """Exit 1, exactly one line on stderr, no output file and no temporary file left."""
+    assert status == 1, err
+    assert len(err) == 1, err
+    for out in outputs:
+        out = Path(out)
+        assert not out.exists(), f"{out} was left behind"
+        assert not list(out.parent.glob(f".{out.name}.*")), "a temporary file was left behind"
+    return err[0]
+
+
+def read_table(path):
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    return rows[0], rows[1:]
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """A small demonstrations CSV, a model fitted from it by `coarm fit`, and a leader stream."""
+    folder = tmp_path_factory.mktemp("cli")
+    demos, _ = demos_file(folder, LENGTHS)
+    model = folder / "model.npz"
+    assert cli.main(["fit", str(demos), "-o", str(model)]) == 0
+    d = synthetic_set(LENGTHS)[1]
+    t = np.arange(0.0, d.duration + 0.2, 0.002)
+    states = np.stack([np.interp(t, d.elapsed, d.arms["leader"].pose[:, c]) for c in range(7)], axis=1)
+    states[:, 3:] /= np.linalg.norm(states[:, 3:], axis=1, keepdims=True)
+    leader = folder / "leader.csv"
+    write_leader_stream_csv(leader, t, states)
+    return demos, model, leader
+
+
+# --------------------------------------------------------------------------------------
+# good input
+
+
+def test_fit_follow_inspect_end_to_end_in_a_subprocess(files, tmp_path):
+    demos, _, leader = files
+    model = tmp_path / "m.npz"
+    r = run_coarm(["fit", demos, "-o", model])
+    assert r.returncode == 0 and model.exists(), r.stderr
+    assert r.stdout == "" and "wrote" in r.stderr and "Traceback" not in r.stderr
+    r = run_coarm(["inspect", model])
+    assert r.returncode == 0, r.stderr
+    for word in ("demo-0", "demo-1", "demo-2", "level", "nodes", "leaders: leader", "followers: follower",
+                 "follower.grasper", "settings", "spread_threshold=0.0015"):  # fmt: skip
+        assert word in r.stdout, word
+    out = tmp_path / "out.csv"
+    r = run_coarm(["follow", model, leader, "-o", out])
+    assert r.returncode == 0, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "ticks" in r.stderr
+    header, rows = read_table(out)
+    assert header == FOLLOWER_COLUMNS
+    stream = read_leader_stream(leader)
+    assert len(rows) == len(stream.t)
+    numbers = np.array([[float(x) for i, x in enumerate(row) if header[i] != "demo"] for row in rows])
+    assert np.isfinite(numbers).all()
+    assert np.allclose(numbers[:, 0], stream.t, rtol=0, atol=1e-12)
+    assert {row[header.index("demo")] for row in rows} <= {"demo-0", "demo-1", "demo-2"}
+    # the stream is demo-1 replayed: recognized and followed to its end
+    assert rows[-1][header.index("demo")] == "demo-1"
+    assert float(rows[-1][header.index("phase")]) > 0.8
+    # the same files from the same inputs, byte for byte
+    again = tmp_path / "again.csv"
+    assert cli.main(["follow", str(model), str(leader), "-o", str(again)]) == 0
+    assert again.read_bytes() == out.read_bytes()
+    assert model.read_bytes() == files[1].read_bytes()
+
+
+def test_settings_options_are_applied(files, tmp_path, capsys):
+    demos, _, leader = files
+    model = tmp_path / "m.npz"
+    status, _, err = main(capsys, "fit", demos, "-o", model, "--spread-threshold", "0.002", "--feedforward", "no",
+                          "--window", "4", "--basis-per-second", "6")  # fmt: skip
+    assert status == 0, err
+    settings = load(model).settings
+    assert settings.database.spread_threshold == 0.002 and settings.follower.feedforward is False
+    assert settings.recognition.window == 4 and settings.dmp.basis_per_second == 6.0
+    status, out, _ = main(capsys, "inspect", model)
+    assert status == 0 and "spread_threshold=0.002" in out and "feedforward=False" in out and "window=4" in out
+    # run-time settings at follow time override the model's for that run only
+    fast, slow = tmp_path / "fast.csv", tmp_path / "slow.csv"
+    assert main(capsys, "follow", model, leader, "-o", fast)[0] == 0
+    assert main(capsys, "follow", model, leader, "-o", slow, "--max-linear-velocity", "0.002")[0] == 0
+    steps = {}
+    for name, path in (("fast", fast), ("slow", slow)):
+        header, rows = read_table(path)
+        p = np.array([[float(r[header.index(f"follower.{c}")]) for c in "xyz"] for r in rows])
+        steps[name] = np.linalg.norm(np.diff(p, axis=0), axis=1).max()
+    assert steps["slow"] <= 0.002 * 0.002 * (1 + 1e-6) + 1e-9 < steps["fast"]
+    assert load(model).settings.follower.max_linear_velocity == 0.25
+
+
+def test_bad_setting_values_are_one_line(files, tmp_path, capsys):
+    demos, model, leader = files
+    out = tmp_path / "m.npz"
+    status, _, err = main(capsys, "fit", demos, "-o", out, "--spread-threshold", "-1")
+    assert "spread_threshold" in assert_error(status, err, out)
+    with pytest.raises(SystemExit) as info:  # not a number: argparse's usage error, exit 2
+        cli.main(["fit", str(demos), "-o", str(out), "--window", "three"])
+    assert info.value.code == 2 and not out.exists()
+
+
+def test_endoscope_task_end_to_end(tmp_path, capsys):
+    folder = tmp_path / "endo"
+    assert main(capsys, "scenario", "endoscope", "-o", folder)[0] == 0
+    model = tmp_path / "endo.npz"
+    status, _, err = main(capsys, "fit", folder / "demos.csv", "--leader", "tool_a,tool_b", "--follower", "camera",
+                          "-o", model)  # fmt: skip
+    assert status == 0, err
+    m = load(model)
+    assert m.task.leaders == ("tool_a", "tool_b") and m.task.followers == ("camera",) and m.scalar_channels == ()
+    out = tmp_path / "camera.csv"
+    status, _, err = main(capsys, "follow", model, folder / "steady.leader.csv", "-o", out)
+    assert status == 0, err
+    header, rows = read_table(out)
+    assert header == ["t", *[f"camera.{c}" for c in POSE_CHANNELS], "demo", "phase", "leader_phase", "nu"]
+    truth_header, truth = read_table(folder / "steady.truth.csv")
+    assert len(rows) == len(truth)
+    # the camera follows the demonstration the tools perform
+    want = [r[truth_header.index("demo")] for r in truth]
+    got = [r[header.index("demo")] for r in rows]
+    assert np.mean([a == b for a, b in zip(got[len(got) // 4 :], want[len(want) // 4 :])]) >= 0.95
+    cam = np.array([[float(r[header.index(f"camera.{c}")]) for c in "xyz"] for r in rows])
+    ref = np.array([[float(r[truth_header.index(f"camera.{c}")]) for c in "xyz"] for r in truth])
+    assert np.median(np.linalg.norm(cam - ref, axis=1)[len(rows) // 4 :]) <= 0.003
+
+
+# --------------------------------------------------------------------------------------
+# coarm fit: bad input
+
+
+@pytest.fixture
+def good_demos(tmp_path):
+    return demos_file(tmp_path, LENGTHS)
+
+
+def test_fit_nan_cell(good_demos, tmp_path, capsys):
+    path, lines = good_demos
+    set_cell(lines, 9, "follower.qy", "nan")
+    out = tmp_path / "m.npz"
+    line = assert_error(*main(capsys, "fit", write_lines(path, lines), "-o", out)[::2], out)
+    assert line.startswith("coarm fit: error: ") and f"{path}:9: column follower.qy: " in line
+    assert "Traceback" not in line
+
+
+def test_fit_missing_column(good_demos, tmp_path, capsys):
+    path, lines = good_demos
+    header = lines[0].split(",")
+    k = header.index("leader.qz")
+    write_lines(path, [",".join(c for i, c in enumerate(row.split(",")) if i != k) for row in lines])
+    out = tmp_path / "m.npz"
+    line = assert_error(*main(capsys, "fit", path, "-o", out)[::2], out)
+    assert f"{path}:1: column leader.qz: " in line and "missing" in line
+
+
+def test_fit_unknown_leader(good_demos, tmp_path, capsys):
+    path, _ = good_demos
+    out = tmp_path / "m.npz"
+    line = assert_error(*main(capsys, "fit", path, "-o", out, "--leader", "left_arm")[::2], out)
+    assert str(path) in line and "left_arm" in line
+
+
+def test_fit_wrong_delimiter(good_demos, tmp_path, capsys):
+    path, lines = good_demos
+    write_lines(path, [row.replace(",", ";") for row in lines])
+    out = tmp_path / "m.npz"
+    line = assert_error(*main(capsys, "fit", path, "-o", out)[::2], out)
+    assert f"{path}:1: " in line and "semicolon" in line
+
+
+def test_fit_missing_file(tmp_path, capsys):
+    out = tmp_path / "m.npz"
+    missing = tmp_path / "nope.csv"
+    line = assert_error(*main(capsys, "fit", missing, "-o", out)[::2], out)
+    assert str(missing) in line and "no such file" in line.lower()
+
+
+def test_fit_failure_keeps_an_existing_model(good_demos, tmp_path, capsys):
+    path, lines = good_demos
+    out = tmp_path / "m.npz"
+    out.write_bytes(b"precious")
+    set_cell(lines, 5, "t", "soon")
+    status, _, err = main(capsys, "fit", write_lines(path, lines), "-o", out)
+    assert status == 1 and len(err) == 1 and f"{path}:5: column t: " in err[0]
+    assert out.read_bytes() == b"precious" and not list(tmp_path.glob(".m.npz.*"))
+
+
+def test_fit_in_a_subprocess_is_one_line_and_debug_shows_the_traceback(good_demos, tmp_path):
+    path, lines = good_demos
+    set_cell(lines, 7, "leader.x", "")
+    write_lines(path, lines)
+    out = tmp_path / "m.npz"
+    line = assert_fails_cleanly(run_coarm(["fit", path, "-o", out]), out)
+    assert f"{path}:7: column leader.x: " in line
+    r = run_coarm(["--debug", "fit", path, "-o", out])
+    assert r.returncode != 0 and "Traceback" in r.stderr and "InputError" in r.stderr and not out.exists()
+
+
+# --------------------------------------------------------------------------------------
+# coarm follow / inspect: bad input
+
+
+def test_follow_leader_column_missing(files, tmp_path, capsys):
+    _, model, leader = files
+    header, rows = read_table(leader)
+    k = header.index("leader.qw")
+    bad = tmp_path / "bad.csv"
+    write_lines(bad, [",".join(c for i, c in enumerate(r) if i != k) for r in [header, *rows]])
+    out = tmp_path / "out.csv"
+    line = assert_error(*main(capsys, "follow", model, bad, "-o", out)[::2], out)
+    assert f"{bad}:1: column leader.qw: " in line
+
+
+def test_follow_non_numeric_cell(files, tmp_path, capsys):
+    _, model, leader = files
+    lines = leader.read_text().splitlines()
+    set_cell(lines, 12, "leader.y", "0.0O1")
+    bad = write_lines(tmp_path / "bad.csv", lines)
+    out = tmp_path / "out.csv"
+    line = assert_error(*main(capsys, "follow", model, bad, "-o", out)[::2], out)
+    assert f"{bad}:12: column leader.y: " in line and "0.0O1" in line
+
+
+@pytest.mark.parametrize("what", ["csv", "random-npz", "missing", "empty"])
+def test_follow_model_that_is_not_a_model(files, tmp_path, capsys, what):
+    demos, _, leader = files
+    if what == "csv":
+        model = demos
+    elif what == "random-npz":
+        model = tmp_path / "weights.npz"
+        np.savez(model, w=np.zeros(3))
+    elif what == "missing":
+        model = tmp_path / "nothing.npz"
+    else:
+        model = tmp_path / "empty.npz"
+        model.write_bytes(b"")
+    out = tmp_path / "out.csv"
+    for command in (["follow", model, leader, "-o", out], ["inspect", model]):
+        line = assert_error(*main(capsys, *command)[::2], out)
+        assert line.startswith(f"coarm {command[0]}: error: {model}: ")
+
+
+def test_follow_leaders_of_another_task(files, tmp_path, capsys):
+    _, model, leader = files
+    header, rows = read_table(leader)
+    other = tmp_path / "tools.csv"
+    write_lines(other, [",".join(c.replace("leader.", "tool_a.") for c in header), *[",".join(r) for r in rows]])
+    out = tmp_path / "out.csv"
+    line = assert_error(*main(capsys, "follow", model, other, "-o", out)[::2], out)
+    assert str(other) in line and "leader" in line
+
+
+def test_follow_debug_shows_the_traceback(files, tmp_path):
+    demos, _, leader = files
+    out = tmp_path / "out.csv"
+    r = run_coarm(["--debug", "follow", demos, leader, "-o", out])
+    assert r.returncode != 0 and "Traceback" in r.stderr and "ModelFileError" in r.stderr and not out.exists()
+
+
+def test_inspect_into_a_closed_pipe_is_quiet(files):
+    # `coarm inspect MODEL | head -1`: the reader goes away; no traceback for that
+    env = dict(os.environ, PYTHONPATH=str(REPO / "src"))
+    p = subprocess.Popen([sys.executable, "-m", "coarm", "inspect", str(files[1])], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, env=env)  # fmt: skip
+    assert p.stdout.readline().startswith(b"coarm model")
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    p.wait(timeout=60)
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err

@@ -1,0 +1,614 @@
+"""The follower controller: online faults, speed adaptation, ablations, switching (issues #6, #7).
+
+Faults go through the Python controller (``model.follower().run`` / ``.step``)
+and through ``coarm follow`` on CSV streams. Whatever arrives, the output has
+one finite row per tick and no per-tick step larger than the velocity limit
+allows; a missing or unknown leader makes the follower decelerate and hold,
+never jump, and it resumes in step afterwards.
+
+One model of the built-in peg transfer is fitted per module; executions are
+cut short (to 17 s of the 22 s task) where the whole task is not needed.
+"""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from coarm import cli
+from coarm.evaluation import distinct_mask
+from coarm.follower import (
+    FOLLOWER_STATUS,
+    FOLLOWING,
+    HOLDING_MISSING,
+    HOLDING_UNKNOWN,
+    NU_HALTED,
+    FollowerCommand,
+    speed_factor,
+)
+from coarm.geometry import quaternion_angle
+from coarm.io import read_leader_stream, write_leader_stream_csv
+from coarm.model import fit
+from coarm.scenarios import (
+    OperatorProfile,
+    endoscope_task,
+    moving_phase,
+    peg_transfer,
+    simulate_operator,
+    standard_executions,
+)
+
+# a warning is a second line on the user's stderr: none may escape
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
+
+#: End of the cut-down steady execution, s; the faults start at FAULT, where leader and follower both move.
+END = 17.0
+FAULT = 14.0
+#: Relative slack on the velocity limits: the cap extrapolates the path speed over a step to first
+#: order, so where the path speed turns from falling to rising a step can exceed it by ~3e-4.
+LIMIT_SLACK = 1e-3
+
+
+@pytest.fixture(scope="module")
+def peg():
+    demos = peg_transfer()
+    return demos, fit(demos)
+
+
+@pytest.fixture(scope="module")
+def steady(peg):
+    demos, _ = peg
+    e = simulate_operator(demos, 0, OperatorProfile(), rate=500.0)
+    k = int(np.searchsorted(e.t, END))
+    return e, e.t[:k].copy(), e.states[:k].copy()
+
+
+@pytest.fixture(scope="module")
+def follower(peg):
+    return peg[1].follower()
+
+
+@pytest.fixture(scope="module")
+def clean(follower, steady):
+    _, t, states = steady
+    return follower.run(t, states)
+
+
+# --------------------------------------------------------------------------------------
+# what every run must satisfy
+
+
+def steps(run):
+    """Largest position step (m) and orientation step (rad) over follower arms at each tick (0 at tick 0)."""
+    a = run.poses.shape[1]
+    pos = np.zeros(len(run.t))
+    ang = np.zeros(len(run.t))
+    for i in range(a):
+        pos[1:] = np.maximum(pos[1:], np.linalg.norm(np.diff(run.poses[:, i, :3], axis=0), axis=1))
+        ang[1:] = np.maximum(ang[1:], quaternion_angle(run.poses[1:, i, 3:], run.poses[:-1, i, 3:]))
+    return pos, ang
+
+
+def accepted_dt(t):
+    """Seconds since the last tick whose time increased (0 for an ignored tick and the first)."""
+    t = np.asarray(t, dtype=float)
+    latest = np.maximum.accumulate(t)
+    dt = np.zeros(len(t))
+    dt[1:] = np.where(t[1:] > latest[:-1], t[1:] - latest[:-1], 0.0)
+    return dt
+
+
+def check_output(run, t, limit=0.25, angular_limit=3.0):
+    """One finite row per tick, unit quaternions, and no step beyond the velocity limits."""
+    k = len(t)
+    assert len(run.t) == k and run.poses.shape[0] == k and run.scalars.shape[0] == k
+    for name in ("poses", "scalars", "phase", "leader_phase", "nu", "rate"):
+        value = getattr(run, name)
+        assert np.isfinite(value).all(), f"{name} is not finite on every tick"
+    assert np.allclose(np.linalg.norm(run.poses[:, :, 3:], axis=2), 1.0, atol=1e-9)
+    assert np.all((run.phase >= 0) & (run.phase <= 1)) and np.all((run.leader_phase >= 0) & (run.leader_phase <= 1))
+    pos, ang = steps(run)
+    dt = accepted_dt(t)
+    over = pos - (limit * dt * (1 + LIMIT_SLACK) + 1e-12)
+    assert over.max() <= 0.0, f"a step of {pos[np.argmax(over)] * 1e3:.4f} mm at t={t[np.argmax(over)]:.3f}"
+    # (the angle between two equal quaternions comes out of arccos as up to ~2e-8 rad)
+    assert np.all(ang <= angular_limit * dt * (1 + LIMIT_SLACK) + 1e-7)
+    return pos
+
+
+def speed(run, t):
+    """Follower linear speed per tick, m/s (0 at ignored ticks)."""
+    pos, _ = steps(run)
+    dt = accepted_dt(t)
+    return np.where(dt > 0, pos / np.where(dt > 0, dt, 1.0), 0.0)
+
+
+def assert_holds(run, t, lo, hi, status, settle=0.3):
+    """From ``lo + settle`` to ``hi`` the follower stands still with the given status; it decelerated."""
+    inside = (t >= lo + settle) & (t < hi)
+    assert inside.any()
+    assert np.all(run.status[inside] == status), {FOLLOWER_STATUS[s] for s in run.status[inside]}
+    assert speed(run, t)[inside].max() <= 1e-4
+    assert np.ptp(run.phase[inside]) <= 1e-9 and np.ptp(run.states[inside], axis=0).max() <= 1e-9
+    assert np.all(run.nu[inside] == NU_HALTED)
+    # the rate only falls from the moment the follower holds: it decelerates, it never speeds up
+    held = np.flatnonzero((t >= lo) & (t < hi) & (run.status == status))
+    assert len(held) and np.all(np.diff(run.rate[held[0] :][: len(held)]) <= 1e-12)
+
+
+def assert_resumes(run, t, clean, hi, true_phase):
+    """After ``hi`` the follower follows again and ends in step with the undisturbed run."""
+    after = t >= hi + 0.1
+    assert np.mean(run.status[after] == FOLLOWING) > 0.95
+    assert abs(run.phase[-1] - clean.phase[-1]) <= 0.005, (run.phase[-1], clean.phase[-1])
+    assert np.linalg.norm(run.states[-1, :3] - clean.states[-1, :3]) <= 0.002
+    # catching up, it never gets ahead of the operator
+    assert np.max(run.phase - true_phase) <= 0.02
+
+
+def burst(t, states, lo, seconds, columns=slice(None)):
+    out = states.copy()
+    out[(t >= lo) & (t < lo + seconds), columns] = np.nan
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# online faults through the Python controller
+
+
+def test_clean_run_is_the_reference(clean, steady, peg):
+    e, t, _ = steady
+    check_output(clean, t)
+    assert clean.backward_ticks == 0 and np.all(clean.status[t > 0.5] == FOLLOWING)
+    assert np.max(np.abs(clean.phase - e.phase[: len(t)])[t > 2.5]) <= 0.01
+    # the fault window lies where the follower moves: holding there is visible
+    moving = (t >= FAULT) & (t < FAULT + 1.0)
+    assert np.median(speed(clean, t)[moving]) > 0.01
+
+
+@pytest.mark.parametrize("seconds", [0.1, 0.5, 1.0])
+def test_burst_of_missing_samples_holds_then_resumes(follower, steady, clean, seconds):
+    e, t, states = steady
+    run = follower.run(t, burst(t, states, FAULT, seconds))
+    check_output(run, t)
+    assert np.array_equal(run.states[t < FAULT], clean.states[t < FAULT])
+    timeout = follower.settings.missing_timeout
+    inside = (t >= FAULT + timeout + 0.004) & (t < FAULT + seconds)
+    assert np.all(run.status[inside] == HOLDING_MISSING)
+    if seconds >= 0.5:
+        assert_holds(run, t, FAULT, FAULT + seconds, HOLDING_MISSING)
+    else:  # too short to come to rest: it slows down, it does not stop dead
+        assert speed(run, t)[inside][-1] < 0.5 * speed(clean, t)[inside][-1]
+    assert_resumes(run, t, clean, FAULT + seconds, e.phase[: len(t)])
+
+
+def test_single_missing_rows_change_little(follower, steady, clean):
+    e, t, states = steady
+    bad = states.copy()
+    rows = np.arange(100, len(t), 97)
+    bad[rows] = np.nan
+    run = follower.run(t, bad)
+    check_output(run, t)
+    # one missing 2 ms sample is bridged: the follower never holds for it
+    assert not np.any(run.status == HOLDING_MISSING)
+    assert np.max(np.linalg.norm(run.states[:, :3] - clean.states[:, :3], axis=1)) <= 0.001
+    assert abs(run.phase[-1] - clean.phase[-1]) <= 0.002
+
+
+@pytest.fixture(scope="module")
+def whole_samples_missing(follower, steady):
+    _, t, states = steady
+    return follower.run(t, burst(t, states, FAULT, 0.5))
+
+
+@pytest.mark.parametrize("column", [0, 4])
+def test_one_non_finite_coordinate_is_a_missing_sample(follower, steady, whole_samples_missing, column):
+    e, t, states = steady
+    whole = whole_samples_missing
+    bad = states.copy()
+    inside = (t >= FAULT) & (t < FAULT + 0.5)
+    bad[inside, column] = np.where(np.arange(inside.sum()) % 2, np.inf, np.nan)
+    one = follower.run(t, bad)
+    check_output(one, t)
+    # a sample with one bad coordinate is as missing as one with none at all
+    for name in ("poses", "phase", "leader_phase", "nu", "status"):
+        assert np.array_equal(getattr(one, name), getattr(whole, name)), name
+
+
+def test_teleport_far_from_every_demonstration_holds_then_resumes(follower, steady, clean):
+    e, t, states = steady
+    far = states.copy()
+    inside = (t >= FAULT) & (t < FAULT + 1.0)
+    far[inside, 0] += 0.10
+    run = follower.run(t, far)
+    check_output(run, t)
+    # known as unknown from the first grid sample that sees it, for as long as it lasts
+    assert np.all(run.status[(t >= FAULT + 0.02) & (t < FAULT + 1.0)] == HOLDING_UNKNOWN)
+    assert_holds(run, t, FAULT, FAULT + 1.0, HOLDING_UNKNOWN)
+    assert np.all(run.distance[(t >= FAULT + 0.02) & (t < FAULT + 1.0)] > 0.05)
+    assert_resumes(run, t, clean, FAULT + 1.0, e.phase[: len(t)])
+    assert np.all(run.recognized_demo[t >= FAULT + 1.1] == 0)
+
+
+def test_teleport_while_the_leader_rests_keeps_the_demonstration(follower, peg):
+    # the second half of the peg transfer: the leader rests while the follower places the ring,
+    # and only the memory of the first half tells the demonstrations apart
+    demos, _ = peg
+    e = simulate_operator(demos, 2, OperatorProfile(), rate=500.0)
+    sel = e.t < 19.0
+    t, states = e.t[sel], e.states[sel].copy()
+    states[(t >= 16.0) & (t < 17.0), 1] -= 0.10
+    run = follower.run(t, states)
+    check_output(run, t)
+    assert_holds(run, t, 16.0, 17.0, HOLDING_UNKNOWN)
+    assert np.all(run.recognized_demo[t >= 17.1] == 2) and np.all(run.status[t >= 17.1] == FOLLOWING)
+    assert np.max(run.phase - e.phase[sel]) <= 0.02
+    # inside a dwell the pose cannot time the leader: the time it was away is lost, no more
+    lag = e.phase[sel][-1] - run.phase[-1]
+    assert 0.0 <= lag <= 1.0 / demos.durations[2] + 0.005
+    back = t >= 17.1
+    assert run.phase[-1] - run.phase[back][0] >= 0.9 * (t[-1] - 17.1) / demos.durations[2]
+
+
+def test_dropped_ticks(follower, steady, clean):
+    e, t, states = steady
+    keep = np.ones(len(t), bool)
+    for start in range(100, len(t), 61):
+        keep[start : start + 1 + start % 7] = False  # gaps of 1 to 7 ticks
+    keep &= ~((t >= FAULT) & (t < FAULT + 0.5))
+    keep[-1] = True
+    run = follower.run(t[keep], states[keep])
+    check_output(run, t[keep])
+    # short gaps are bridged: the same motion as with every tick
+    ref = clean.states[keep, :3]
+    before = t[keep] < FAULT
+    assert np.max(np.linalg.norm(run.states[before, :3] - ref[before], axis=1)) <= 0.001
+    # after half a second without ticks the follower resumes from where it stood, from rest
+    first = int(np.argmax(t[keep] >= FAULT + 0.5))
+    assert np.linalg.norm(run.states[first, :3] - run.states[first - 1, :3]) <= 1e-9
+    assert_resumes(run, t[keep], clean, FAULT + 0.5, e.phase[: len(t)][keep])
+
+
+def test_time_stamp_jitter(follower, steady, clean):
+    e, t, states = steady
+    rng = np.random.default_rng(7)
+    jittered = t + rng.uniform(-0.3, 0.3, len(t)) * 0.002
+    run = follower.run(jittered, states)
+    check_output(run, jittered)
+    assert run.backward_ticks == 0
+    assert np.max(np.linalg.norm(run.states[:, :3] - clean.states[:, :3], axis=1)) <= 0.001
+    assert abs(run.phase[-1] - clean.phase[-1]) <= 0.002
+
+
+def test_time_going_backwards_and_repeating_is_ignored(follower, steady, clean):
+    e, t, states = steady
+    rng = np.random.default_rng(3)
+    at = np.sort(rng.choice(np.arange(50, len(t)), 40, replace=False))
+    extra_t, extra_s = [], []
+    for k, i in enumerate(at):
+        # repeated stamps, slightly and far back; the pose is anything (it must not matter)
+        extra_t.append(t[i] - [0.0, 0.001, 0.5, 5.0][k % 4])
+        extra_s.append(states[(i * 7) % len(t)] if k % 3 else np.full(7, np.nan))
+    tt = np.insert(t, at + 1, extra_t)
+    ss = np.insert(states, at + 1, extra_s, axis=0)
+    ignored = np.zeros(len(tt), bool)
+    ignored[at + 1 + np.arange(len(at))] = True
+    run = follower.run(tt, ss)
+    check_output(run, tt)
+    assert run.backward_ticks == len(at)
+    # an ignored tick repeats the last command ...
+    i = np.flatnonzero(ignored)
+    assert np.array_equal(run.poses[i], run.poses[i - 1]) and np.array_equal(run.phase[i], run.phase[i - 1])
+    # ... and changes nothing else: without those rows the run is the undisturbed one
+    for name in ("poses", "scalars", "phase", "leader_phase", "nu", "status", "demo"):
+        assert np.array_equal(getattr(run, name)[~ignored], getattr(clean, name)), name
+
+
+def test_a_stream_restarting_its_clock_waits_for_time_to_pass_the_last_tick(follower, steady):
+    e, t, states = steady
+    k = 3000
+    tt = np.concatenate([t[:k], t[:k] - 0.0005])  # the clock restarts: everything after is in the past
+    ss = np.concatenate([states[:k], states[:k]])
+    run = follower.run(tt, ss)
+    check_output(run, tt)
+    assert run.backward_ticks == k
+    assert np.all(run.poses[k:] == run.poses[k - 1])
+
+
+def test_quaternion_sign_flips_change_nothing(follower, steady, clean):
+    e, t, states = steady
+    flipped = states.copy()
+    rng = np.random.default_rng(11)
+    rows = np.zeros(len(t), bool)
+    for lo in rng.uniform(0.5, END - 0.5, 12):
+        rows |= (t >= lo) & (t < lo + rng.uniform(0.01, 0.3))
+    rows |= rng.random(len(t)) < 0.2
+    flipped[rows, 3:] *= -1.0
+    run = follower.run(t, flipped)
+    check_output(run, t)
+    for name in ("poses", "scalars", "phase", "leader_phase", "nu"):
+        assert np.allclose(getattr(run, name), getattr(clean, name), rtol=0, atol=1e-9), name
+    assert np.array_equal(run.status, clean.status) and np.array_equal(run.demo, clean.demo)
+
+
+@pytest.mark.parametrize("fault", ["missing", "teleport", "gap", "jitter"])
+def test_velocity_limit_binds(peg, steady, fault):
+    # a limit below the demonstrated follower speeds, so that it matters
+    e, t, states = steady
+    limit = 0.04
+    follower = peg[1].follower(max_linear_velocity=limit)
+    if fault == "missing":
+        states = burst(t, states, FAULT, 1.0)
+    elif fault == "teleport":
+        states = states.copy()
+        states[(t >= FAULT) & (t < FAULT + 1.0), :3] += 0.1
+    elif fault == "gap":
+        keep = ~((t >= FAULT) & (t < FAULT + 0.5))
+        t, states = t[keep], states[keep]
+    else:
+        t = t + np.random.default_rng(5).uniform(-0.3, 0.3, len(t)) * 0.002
+    run = follower.run(t, states)
+    pos = check_output(run, t, limit=limit)
+    # the limit was reached: the check above had something to check
+    dt = accepted_dt(t)
+    assert np.max(pos[dt > 0] / dt[dt > 0]) >= 0.99 * limit
+
+
+# --------------------------------------------------------------------------------------
+# coarm follow on CSV streams with faults
+
+
+def _follow(tmp_path, capsys, model_path, t, states, name):
+    stream = tmp_path / f"{name}.csv"
+    write_leader_stream_csv(stream, t, states)
+    out = tmp_path / f"{name}.out.csv"
+    capsys.readouterr()
+    status = cli.main(["follow", str(model_path), str(stream), "-o", str(out)])
+    err = capsys.readouterr().err
+    assert status == 0, err
+    with open(out, newline="") as f:
+        rows = list(csv.reader(f))
+    return rows[0], rows[1:], err
+
+
+@pytest.fixture(scope="module")
+def model_file(peg, tmp_path_factory):
+    path = tmp_path_factory.mktemp("model") / "peg.npz"
+    peg[1].save(path)
+    return path
+
+
+def _numbers(header, rows):
+    """Every column but ``demo`` as floats, and their names."""
+    names = [n for n in header if n != "demo"]
+    keep = [i for i, n in enumerate(header) if n != "demo"]
+    return np.array([[float(r[i]) for i in keep] for r in rows]), names
+
+
+def test_follow_cli_with_faults(tmp_path, capsys, model_file, steady, peg):
+    e, t, states = steady
+    sel = t < 15.5
+    t, states = t[sel], states[sel]
+    bad = burst(t, states, FAULT, 0.5)
+    bad[(t >= 3.0) & (t < 3.2), 4] = np.nan  # one coordinate only
+    bad[(t >= 10.0) & (t < 10.5), 3:] *= -1.0  # sign flips
+    back = np.flatnonzero((t > 5.0) & (np.arange(len(t)) % 400 == 0))
+    tt = t.copy()
+    tt[back] = t[back - 1] - 0.25  # time going backwards
+    tt[back[::2] + 2] = t[back[::2] + 1]  # and repeated stamps
+    n_back = len(back) + len(back[::2])
+    header, rows, err = _follow(tmp_path, capsys, model_file, tt, bad, "faults")
+    numbers, names = _numbers(header, rows)
+    assert len(rows) == len(tt) and np.isfinite(numbers).all()
+    assert f"{n_back} ticks ignored: time did not increase" in err
+    assert "missing leader samples" in err and "held " in err and err.count("\n") == 1
+    # the written output is the Python controller's output, rounded to 10 digits
+    run = peg[1].follower().run(read_leader_stream(tmp_path / "faults.csv").t, bad)
+    assert np.allclose(numbers[:, names.index("follower.x")], run.states[:, 0], rtol=1e-9, atol=1e-12)
+    assert np.allclose(numbers[:, names.index("phase")], run.phase, rtol=1e-9, atol=1e-12)
+    p = numbers[:, [names.index(f"follower.{c}") for c in "xyz"]]
+    step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    assert np.all(step <= 0.25 * accepted_dt(tt)[1:] * (1 + LIMIT_SLACK) + 1e-9)
+
+
+def test_follow_cli_with_a_teleport_and_a_gap(tmp_path, capsys, model_file, steady):
+    e, t, states = steady
+    far = states.copy()
+    far[(t >= FAULT) & (t < FAULT + 1.0), 2] += 0.1
+    keep = ~((t >= 6.0) & (t < 6.5))
+    header, rows, err = _follow(tmp_path, capsys, model_file, t[keep], far[keep], "teleport")
+    numbers, names = _numbers(header, rows)
+    assert len(rows) == keep.sum() and np.isfinite(numbers).all()
+    assert "unknown" in err and "ignored" not in err
+    p = numbers[:, [names.index(f"follower.{c}") for c in "xyz"]]
+    inside = (t[keep] >= FAULT + 0.3) & (t[keep] < FAULT + 1.0)
+    assert np.ptp(p[inside], axis=0).max() <= 1e-9
+    assert np.all(numbers[inside, names.index("nu")] == NU_HALTED)
+    step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    assert np.all(step <= 0.25 * accepted_dt(t[keep])[1:] * (1 + LIMIT_SLACK) + 1e-9)
+    # half a second without ticks, and the command after it is where the follower stood
+    first = int(np.argmax(t[keep] >= 6.5))
+    assert step[first - 1] <= 1e-9
+
+
+# --------------------------------------------------------------------------------------
+# the speed law
+
+
+@settings(max_examples=60)
+@given(
+    nu_min=st.floats(0.01, 0.99),
+    k_n=st.floats(1.0, 200.0),
+    k_p=st.floats(10.0, 5000.0),
+    dd=st.lists(st.floats(-2.0, 2.0), min_size=2, max_size=40),
+)
+def test_speed_factor_properties(nu_min, k_n, k_p, dd):
+    # continuous at 0 with value 1
+    assert speed_factor(0.0, nu_min, k_n, k_p) == pytest.approx(1.0, abs=1e-12)
+    eps = 1e-9
+    assert speed_factor(eps, nu_min, k_n, k_p) == pytest.approx(1.0, abs=1e-5)
+    assert speed_factor(-eps, nu_min, k_n, k_p) == pytest.approx(1.0, abs=1e-5)
+    x = np.sort(np.asarray(dd))
+    nu = speed_factor(x, nu_min, k_n, k_p)
+    scalar = np.array([speed_factor(float(v), nu_min, k_n, k_p) for v in x])
+    assert np.allclose(nu, scalar, rtol=1e-12, atol=0)
+    # never below nu_min, monotone increasing, halting far ahead, nu_min far behind
+    assert np.all(nu >= nu_min * (1 - 1e-12))
+    assert np.all(nu[1:] >= nu[:-1])
+    assert speed_factor(800.0 / k_p, nu_min, k_n, k_p) == math.inf
+    assert speed_factor(-800.0 / k_n, nu_min, k_n, k_p) == pytest.approx(nu_min, rel=1e-9)
+    # strictly increasing where it is not saturated
+    assert speed_factor(-0.01, nu_min, k_n, k_p) < 1.0 < speed_factor(0.001, nu_min, k_n, k_p)
+
+
+def test_speed_factor_has_the_papers_defaults():
+    # nu_min 0.1, K_n 40, K_p 1000
+    assert speed_factor(-0.05) == pytest.approx(0.1 + 0.9 * math.exp(-2.0), rel=1e-12)
+    assert speed_factor(0.001) == pytest.approx(math.exp(1.0), rel=1e-12)
+    assert np.array_equal(speed_factor(np.array([-0.05, 0.0, 0.001, 1.0])),
+                          [speed_factor(-0.05), 1.0, speed_factor(0.001), math.inf])  # fmt: skip
+
+
+# --------------------------------------------------------------------------------------
+# follower behaviour on operator executions
+
+
+@pytest.fixture(scope="module")
+def endoscope():
+    demos = endoscope_task()
+    return demos, fit(demos)
+
+
+@pytest.fixture(scope="module")
+def slow_pauses(peg):
+    """0.5x with a pause where only the leader moves and one where both arms move, cut after the second."""
+    demos, _ = peg
+    d = demos[1]
+    first = moving_phase(d, demos.task.leaders, 0.02, 0.25)
+    second = moving_phase(d, demos.task.leaders, 0.62, 0.70)
+    e = simulate_operator(demos, 1, OperatorProfile(speed=0.5, pauses=((first, 1.5), (second, 2.0))), rate=500.0)
+    edges = np.flatnonzero(np.diff(e.paused.astype(int)))
+    k = int(np.searchsorted(e.t, e.t[edges[-1]] + 1.5))
+    return e, k
+
+
+def _pauses(paused):
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], paused.astype(int), [0]])))
+    return list(zip(edges[::2], edges[1::2]))
+
+
+def test_slow_operator_with_pauses(peg, slow_pauses, follower):
+    e, k = slow_pauses
+    t = e.t[:k]
+    run = follower.run(t, e.states[:k])
+    check_output(run, t)
+    v = speed(run, t)
+    truth_speed = np.linalg.norm(np.diff(e.follower_poses["follower"][:k, :3], axis=0), axis=1) / 0.002
+    pauses = _pauses(e.paused[:k])
+    assert len(pauses) == 2
+    for a, b in pauses:
+        settled = (t >= t[a] + 0.5) & (t < t[b])
+        assert v[settled].max() <= 0.002, v[settled].max()
+    # the second pause falls where the follower moves: standing still there is not for free
+    a, _ = pauses[1]
+    assert truth_speed[a - 250 : a - 50].max() > 0.005
+    # never ahead of the operator
+    valid = t >= 0.5
+    assert np.max((run.phase - e.phase[:k])[valid]) <= 0.02
+    # and in step outside the pauses' ramps
+    assert np.median(np.abs(run.phase - e.phase[:k])[t > 3.0]) <= 0.005
+
+
+def test_without_speed_adaptation_the_follower_overtakes(peg, slow_pauses, follower):
+    e, k = slow_pauses
+    k = int(np.searchsorted(e.t, 6.0))
+    t, states = e.t[:k], e.states[:k]
+    ablation = peg[1].follower(speed_adaptation=False).run(t, states)
+    coarm = follower.run(t, states)
+    check_output(ablation, t)
+    true = e.phase[:k]
+    assert np.max(ablation.phase - true) > 0.05
+    assert np.max((coarm.phase - true)[t >= 0.5]) <= 0.02
+
+
+def test_pose_at_phase_jumps(peg, steady, clean):
+    _, t, states = steady
+    k = int(np.searchsorted(t, 12.0))  # through the handover, where the follower moves
+    ablation = peg[1].follower(synthesis="pose-at-phase").run(t[:k], states[:k])
+    coarm_step = steps(clean)[0][:k].max()
+    ablation_step = steps(ablation)[0].max()
+    assert np.isfinite(ablation.states).all()
+    assert ablation_step > 3.0 * coarm_step, (ablation_step, coarm_step)
+
+
+@pytest.mark.parametrize("task", ["peg", "endoscope"])
+def test_intent_change_ends_on_the_new_demonstration(task, peg, endoscope, follower):
+    # peg transfer: both followers rest at the switch; endoscope: the camera must move onto the new path
+    demos, model = peg if task == "peg" else endoscope
+    e = standard_executions(demos)["intent-change"]
+    run = (follower if task == "peg" else model.follower()).run(e.t, e.states)
+    check_output(run, e.t)
+    new = int(e.demo[-1])
+    assert new != int(e.demo[0])
+    end = e.t >= e.t[-1] - 2.0
+    assert np.all(run.demo[end] == new) and np.all(run.recognized_demo[end] == new)
+    error = np.linalg.norm(run.states[:, :3] - e.follower_state()[:, :3], axis=1)
+    assert np.median(error[end]) <= 0.003
+    assert steps(run)[0].max() <= 0.0006
+
+
+def test_endoscope_two_leaders_one_follower(endoscope):
+    demos, model = endoscope
+    assert model.task.leaders == ("tool_a", "tool_b") and model.task.followers == ("camera",)
+    assert model.scalar_channels == ()
+    follower = model.follower()
+    for j in range(len(demos)):
+        e = simulate_operator(demos, j, OperatorProfile(), rate=250.0)
+        run = follower.run(e.t, e.states)
+        check_output(run, e.t)
+        assert run.poses.shape == (len(e.t), 1, 7) and run.scalars.shape == (len(e.t), 0)
+        valid = distinct_mask(demos, e) & (e.t >= 0.5)
+        assert valid.sum() > 0.2 * len(e.t)
+        assert np.mean(run.recognized_demo[valid] == j) >= 0.98
+        error = np.linalg.norm(run.states[:, :3] - e.follower_state()[:, :3], axis=1)
+        assert np.median(error[e.t >= 0.5]) <= 0.003
+
+
+def test_step_matches_run_row_for_row(peg, steady):
+    _, t, states = steady
+    k = 1500
+    tt, ss = t[:k].copy(), states[:k].copy()
+    ss[200:230] = np.nan
+    tt[400] = tt[399] - 0.01
+    ss[600:640, 3:] *= -1
+    follower = peg[1].follower()
+    run = follower.run(tt, ss)
+    follower.reset()
+    for i in range(k):
+        cmd = follower.step(tt[i], ss[i])
+        assert isinstance(cmd, FollowerCommand)
+        assert np.array_equal(cmd.poses, run.poses[i]) and np.array_equal(cmd.scalars, run.scalars[i])
+        assert np.array_equal(cmd.velocity, run.velocity[i])
+        assert cmd.demo == run.demo[i] and cmd.label == run.labels[run.demo[i]]
+        assert cmd.phase == run.phase[i] and cmd.leader_phase == run.leader_phase[i] and cmd.nu == run.nu[i]
+        assert cmd.status == FOLLOWER_STATUS[run.status[i]]
+        # the command owns its arrays
+        assert not np.shares_memory(cmd.poses, follower.pose)
+    assert follower.backward_ticks == run.backward_ticks == 1
+    assert cmd.t == tt[-1]
+    assert "FollowerCommand(" in repr(cmd)
+
+
+def test_a_run_starts_from_a_clean_slate(peg, steady, follower, clean):
+    # the module's follower has run many streams by now: its run must equal a fresh follower's
+    _, t, states = steady
+    k = 2000
+    again = follower.run(t[:k], states[:k])
+    fresh = peg[1].follower().run(t[:k], states[:k])
+    for name in ("poses", "scalars", "velocity", "demo", "phase", "leader_phase", "nu", "rate", "status",
+                 "recognized", "node", "leader_time", "recognized_demo"):  # fmt: skip
+        assert np.array_equal(getattr(again, name), getattr(fresh, name), equal_nan=True), name
+        assert np.array_equal(getattr(again, name), getattr(clean, name)[:k], equal_nan=True), name

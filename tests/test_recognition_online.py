@@ -1,0 +1,428 @@
+"""Online recognition: the resampled window, the tempo fit, the tracks, and the recognizer on replays.
+
+Each fast path is compared with a simple reference: the window with ``np.interp``
+over the valid observations, the tempo with ``np.polyfit``, the compiled track
+update with its NumPy reference ``_track_reference``.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from coarm.compiled import HAVE_NUMBA
+from coarm.database import DatabaseSettings, build_database
+from coarm.evaluation import distinct_mask, observable_mask
+from coarm.geometry import POSE_SIZE, pose_distance
+from coarm.model import fit
+from coarm.recognition import (
+    _TIMING_HORIZON,
+    _TRACK_KERNEL,
+    TRACKING,
+    UNKNOWN,
+    WAITING,
+    ObservationWindow,
+    RecognitionSettings,
+    Recognizer,
+    TempoRegression,
+    _track_reference,
+    leader_runs,
+)
+from coarm.scenarios import OperatorProfile, endoscope_task, peg_transfer, simulate_operator
+from test_database import random_samples
+
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
+
+PERIOD = 0.008
+
+
+# --------------------------------------------------------------------------------------
+# the observation window
+
+
+def random_stream(rng, k, n_arms, missing=0.0, flips=0.0):
+    """Irregular tick times and a smooth random leader motion, some samples missing, some signs flipped."""
+    t = np.cumsum(rng.uniform(1e-4, 0.02, k))
+    pos = np.cumsum(rng.normal(0.0, 2e-3, (k, n_arms, 3)), axis=0)
+    rot = np.cumsum(rng.normal(0.0, 0.05, (k, n_arms, 3)), axis=0)
+    angle = np.linalg.norm(rot, axis=2, keepdims=True)
+    q = np.concatenate([np.cos(angle / 2), np.sin(angle / 2) * rot / np.maximum(angle, 1e-12)], axis=2)
+    clean = np.concatenate([pos, q], axis=2).reshape(k, n_arms * POSE_SIZE)
+    observed = clean.copy()
+    for a in range(n_arms):
+        flip = rng.random(k) < flips
+        observed[flip, 7 * a + 3 : 7 * a + 7] *= -1.0
+    gone = rng.random(k) < missing
+    gone[0] = False
+    observed[gone, rng.integers(0, n_arms * POSE_SIZE, gone.sum())] = np.nan
+    return t, clean, observed, ~gone
+
+
+def reference_window(t_valid, states_valid, times, n_arms):
+    """Linear interpolation of positions and of sign-aligned quaternions (normalized) at ``times``."""
+    aligned = states_valid.copy()
+    for a in range(n_arms):
+        q = aligned[:, 7 * a + 3 : 7 * a + 7]
+        for i in range(1, len(q)):
+            if np.dot(q[i], q[i - 1]) < 0:
+                q[i] *= -1.0
+    out = np.stack([np.interp(times, t_valid, aligned[:, c]) for c in range(aligned.shape[1])], axis=1)
+    for a in range(n_arms):
+        q = out[:, 7 * a + 3 : 7 * a + 7]
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return out
+
+
+def same_rotations(a, b, n_arms, atol):
+    """Rows of ``a`` and ``b`` hold the same positions and the same rotations (either quaternion sign)."""
+    for k in range(n_arms):
+        o = 7 * k
+        assert np.allclose(a[:, o : o + 3], b[:, o : o + 3], rtol=0, atol=atol)
+        dot = np.abs(np.sum(a[:, o + 3 : o + 7] * b[:, o + 3 : o + 7], axis=1))
+        assert np.all(dot >= 1.0 - atol)
+
+
+@settings(max_examples=40)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    w=st.integers(1, 6),
+    n_arms=st.integers(1, 2),
+    missing=st.sampled_from([0.0, 0.2]),
+    flips=st.sampled_from([0.0, 0.3]),
+)
+def test_window_resamples_like_interpolation(seed, w, n_arms, missing, flips):
+    rng = np.random.default_rng(seed)
+    t, clean, observed, valid = random_stream(rng, 150, n_arms, missing, flips)
+    ow = ObservationWindow(w, PERIOD, 7 * n_arms, max_gap=10.0)
+    checked = 0
+    for i in range(len(t)):
+        new = ow.push(t[i], observed[i])
+        if not valid[i]:
+            assert new == 0
+        if not ow.ready:
+            continue
+        assert ow.grid_time <= ow.last_time + 1e-12 and ow.last_time - ow.grid_time < PERIOD + 1e-12
+        times = ow.grid_time - PERIOD * np.arange(w - 1, -1, -1)
+        seen = valid[: i + 1]
+        want = reference_window(t[: i + 1][seen], clean[: i + 1][seen], times, n_arms)
+        same_rotations(ow.window(), want, n_arms, atol=1e-9)
+        assert np.allclose(ow.newest, ow.window()[-1], rtol=0, atol=0)
+        checked += 1
+    assert checked > 0 and ow.restarts == 0
+
+
+def test_window_of_a_pause_is_constant():
+    ow = ObservationWindow(3, PERIOD, 7, max_gap=0.25)
+    pose = np.array([0.01, 0.02, 0.03, 0.5, 0.5, 0.5, 0.5])
+    moving = pose.copy()
+    for i in range(20):
+        moving[0] = 0.001 * i
+        ow.push(0.002 * i, moving)
+    assert not np.allclose(ow.window()[0], ow.window()[-1])
+    pose[0] = moving[0]
+    for i in range(20, 40):  # the operator holds still: every grid sample is the held pose
+        ow.push(0.002 * i, pose if i % 2 else pose * np.r_[1, 1, 1, -1, -1, -1, -1])
+    assert np.allclose(ow.window(), pose[None], rtol=0, atol=1e-15)
+
+
+def test_window_skips_missing_samples():
+    ow = ObservationWindow(3, PERIOD, 7, max_gap=0.25)
+    pose = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    for i in range(10):
+        ow.push(0.004 * i, pose + [0.001 * i, 0, 0, 0, 0, 0, 0])
+    before = ow.window().copy(), ow.last_time, ow.grid_time
+    for k, bad in enumerate([np.nan, np.inf, -np.inf]):
+        state = pose.copy()
+        state[k * 3 % 7] = bad
+        assert ow.push(0.04 + 0.01 * k, state) == 0
+    assert np.array_equal(ow.window(), before[0]) and (ow.last_time, ow.grid_time) == before[1:]
+    # the next valid sample is interpolated against the last valid one, across the missing ones
+    assert ow.push(0.1, pose + [0.1, 0, 0, 0, 0, 0, 0]) > 1
+    t_last, x_last = 0.036, 0.009
+    expected = x_last + (0.1 - x_last) * (ow.grid_time - t_last) / (0.1 - t_last)
+    assert ow.window()[-1, 0] == pytest.approx(expected, abs=1e-12)
+    # a repeated or backward time stamp is ignored too
+    assert ow.push(0.1, pose) == 0 and ow.push(0.05, pose) == 0
+
+
+def test_window_restarts_after_a_long_gap():
+    ow = ObservationWindow(3, PERIOD, 7, max_gap=0.25)
+    pose = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    for i in range(20):
+        ow.push(0.002 * i, pose)
+    assert ow.ready
+    far = pose + [0.05, 0, 0, 0, 0, 0, 0]
+    assert ow.push(0.038 + 0.3, far) == 1  # more than max_gap later: no straight line across the gap
+    assert ow.restarts == 1 and not ow.ready and ow.grid_time == ow.last_time == pytest.approx(0.338)
+    for i in range(1, 10):
+        ow.push(0.338 + 0.002 * i, far)
+    assert ow.ready and np.allclose(ow.window(), far[None])
+    # a gap within max_gap is bridged
+    ow.push(0.338 + 0.018 + 0.2, pose)
+    assert ow.restarts == 1 and ow.ready
+    assert np.all(np.diff(ow.window()[:, 0]) < 0)
+
+
+# --------------------------------------------------------------------------------------
+# the tempo fit
+
+
+@settings(max_examples=40)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    size=st.integers(8, 14),
+    n=st.integers(1, 80),
+    restart_at=st.one_of(st.none(), st.integers(0, 79)),
+)
+def test_tempo_is_a_weighted_least_squares_slope(seed, size, n, restart_at):
+    rng = np.random.default_rng(seed)
+    wall = 100.0 + np.cumsum(rng.uniform(2e-3, 0.05, n))
+    slope = rng.uniform(-0.5, 3.0)
+    demo = 5.0 + slope * (wall - wall[0]) + rng.normal(0.0, 0.02, n)
+    var = rng.uniform(1e-3, 1.0, n)
+    max_rate = 2.5
+    tempo = TempoRegression(size)
+    tempo.reset(0.7)
+    want = 0.7
+    start = 0
+    for i in range(n):
+        if restart_at is not None and i == restart_at:
+            tempo.restart()
+            start = i
+        tempo.update(wall[i], demo[i], var[i], max_rate)
+        lo = max(start, i + 1 - size)
+        if i + 1 - start >= 8:
+            # np.polyfit weights multiply the residuals: 1/sigma for a variance sigma^2
+            fitted = np.polyfit(wall[lo : i + 1], demo[lo : i + 1], 1, w=1.0 / np.sqrt(var[lo : i + 1]))[0]
+            want = min(max(fitted, 0.0), max_rate)
+        assert tempo.rate == pytest.approx(want, rel=1e-7, abs=1e-7), (i, lo)
+
+
+def test_tempo_keeps_its_rate_until_it_has_enough_measurements():
+    tempo = TempoRegression(3)
+    assert tempo.size == 8  # a slope needs at least 8
+    tempo.reset(1.25)
+    for i in range(7):
+        tempo.update(0.01 * i, 0.02 * i, 1.0, 4.0)
+        assert tempo.rate == 1.25
+    tempo.update(0.07, 0.14, 1.0, 4.0)
+    assert tempo.rate == pytest.approx(2.0)
+    # measurements all at one wall time carry no slope: the rate stays
+    tempo.restart()
+    for _ in range(10):
+        tempo.update(1.0, 3.0, 1.0, 4.0)
+    assert tempo.rate == pytest.approx(2.0)
+
+
+# --------------------------------------------------------------------------------------
+# the tracks: compiled kernel against the NumPy reference
+
+
+def _track_inputs(rng, db, runs, settings):
+    n_demos = db.n_demos
+    last = np.arange(db.level_offsets[-2], db.level_offsets[-1])
+    kept = np.sort(rng.choice(last, int(rng.integers(0, min(len(last), 12) + 1)), replace=False)).astype(np.int64)
+    kept_scores = rng.normal(-5.0, 5.0, len(kept))
+    y = db.sample_state[rng.integers(0, db.n_samples)].copy()
+    y[0::7] += rng.normal(0.0, 2e-3, db.n_arms)
+    durations = db.demo_durations
+    t_track = rng.uniform(-0.1, 1.1, n_demos) * durations
+    t_blind = rng.uniform(0.0, 2.0, n_demos) * (rng.random(n_demos) < 0.5)
+    v_track = rng.normal(0.0, 10.0, n_demos)
+    v_track -= v_track.max()
+    rate = float(rng.uniform(0.0, 2.0))
+    dt = float(rng.choice([PERIOD, rng.uniform(0.0, 0.25)]))
+    s = settings
+    params = (
+        PERIOD, s.forward_spread, s.backward_spread, s.tempo_uncertainty, -s.switch_cost, s.match_tolerance,
+        _TIMING_HORIZON, s.tempo_speed,
+    )  # fmt: skip
+    current = int(rng.integers(0, n_demos))
+    return kept, kept_scores, y, t_track, t_blind, v_track, rate, dt, params, current
+
+
+def _outputs(n_demos):
+    return [np.zeros(n_demos), np.zeros(n_demos), np.zeros(n_demos), np.zeros(n_demos),
+            np.zeros(n_demos, np.int64), np.zeros(n_demos, np.bool_), np.zeros(n_demos), np.zeros(n_demos),
+            np.zeros(3)]  # fmt: skip
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed: the compiled track kernel does not exist")
+@settings(max_examples=40)
+@given(seed=st.integers(0, 2**32 - 1), n_demos=st.integers(1, 4), n_arms=st.integers(1, 2))
+def test_track_kernel_matches_the_numpy_reference(seed, n_demos, n_arms):
+    states, demo, elapsed = random_samples(seed % 1000, m=120, n_demos=n_demos, n_arms=n_arms, dwell=seed % 2 == 0)
+    db = build_database(states, demo, elapsed, DatabaseSettings(spread_threshold=3e-3, min_node_size=2))
+    s = RecognitionSettings()
+    runs = leader_runs(db, s.match_tolerance / 4.0)
+    args = (runs["node_start"], runs["node_stop"], runs["state"], runs["demo"], runs["lo"], runs["hi"], runs["speed"])
+    geometry = (db.n_arms, db.position_weight, db.orientation_weight, s.distance_weight)
+    rng = np.random.default_rng(seed)
+    for _ in range(5):
+        kept, scores, y, t_track, t_blind, v_track, rate, dt, params, current = _track_inputs(rng, db, runs, s)
+        ref, fast = _outputs(db.n_demos), _outputs(db.n_demos)
+        _track_reference(kept, scores, *args, y, *geometry, t_track, t_blind, v_track, rate, dt, *params, current,
+                         *ref)  # fmt: skip
+        scratch = (np.zeros(db.n_demos), np.zeros(db.n_demos), np.zeros(db.n_demos), np.zeros(len(runs["first"])))
+        _TRACK_KERNEL(kept, scores, len(kept), *args, y, *geometry, t_track, t_blind, v_track, rate, dt, *params,
+                      current, *fast, *scratch)  # fmt: skip
+        names = ("t", "blind", "v", "near", "run", "jumped", "time", "var", "summary")
+        for name, a, b in zip(names, ref, fast):
+            if a.dtype.kind == "f":
+                assert np.allclose(a, b, rtol=1e-12, atol=1e-12, equal_nan=True), (name, a, b)
+                assert np.array_equal(np.isinf(a), np.isinf(b)), name
+            else:
+                assert np.array_equal(a, b), (name, a, b)
+
+
+# --------------------------------------------------------------------------------------
+# runs of the last level
+
+
+@pytest.fixture(scope="module")
+def peg():
+    demos = peg_transfer()
+    return demos, fit(demos)
+
+
+def _check_runs(db, runs, tolerance):
+    lo_node, hi_node = int(db.level_offsets[-2]), int(db.level_offsets[-1])
+    first = runs["first"]
+    m = db.n_samples
+    ends = np.concatenate([first[1:], [m]])
+    assert first[0] == 0 and np.all(np.diff(first) > 0)
+    for v in range(db.n_nodes):
+        a, b = runs["node_start"][v], runs["node_stop"][v]
+        if not lo_node <= v < hi_node:
+            assert a == b
+            continue
+        # the runs of a node partition its samples
+        assert b > a and first[a] == db.node_start[v] and ends[b - 1] == db.node_stop[v]
+    for r in range(len(first)):
+        rows = np.arange(first[r], ends[r])
+        assert np.all(db.sample_demo[rows] == runs["demo"][r])
+        assert np.all(np.diff(db.sample_original[rows]) == 1)  # consecutive in time
+        assert runs["lo"][r] == db.sample_elapsed[rows[0]] and runs["hi"][r] == db.sample_elapsed[rows[-1]]
+        assert np.array_equal(runs["state"][r], db.sample_state[rows[0]])
+    # within a run every state is within the tolerance of the first
+    run_of = np.repeat(np.arange(len(first)), ends - first)
+    d = pose_distance(db.sample_state, runs["state"][run_of], db.position_weight, db.orientation_weight)
+    # (arccos of the dot of two equal quaternions is up to ~3e-8 rad: 1e-9 m-equivalent)
+    assert np.all(d <= tolerance + 1e-8)
+    assert np.all(np.isfinite(runs["speed"])) and np.all(runs["speed"] >= 0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_runs_on_random_databases(seed):
+    states, demo, elapsed = random_samples(seed, m=300, n_demos=3, n_arms=1 + seed % 2, dwell=True)
+    db = build_database(states, demo, elapsed, DatabaseSettings(spread_threshold=2e-3, min_node_size=2))
+    for tolerance in (0.0, 2.5e-4, 5e-3):
+        runs = leader_runs(db, tolerance)
+        _check_runs(db, runs, tolerance)
+        if tolerance == 0.0:
+            continue  # (equal quaternions are ~1e-9 apart through arccos: a zero tolerance splits a dwell)
+        # a dwell (the same pose repeated within a demonstration) is one run spanning it
+        same = np.all(states[1:] == states[:-1], axis=1) & (demo[1:] == demo[:-1])
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], same.astype(int), [0]])))
+        dwells = [(a, b) for a, b in zip(edges[::2], edges[1::2]) if b - a >= 2]
+        assert dwells
+        position = np.empty(db.n_samples, np.int64)
+        position[db.sample_original] = np.arange(db.n_samples)
+        for a, b in dwells:  # original samples a .. b are the same pose
+            r = int(np.searchsorted(runs["first"], position[a], side="right")) - 1
+            assert runs["lo"][r] <= elapsed[a] and runs["hi"][r] >= elapsed[b]
+
+
+def test_runs_of_the_peg_transfer(peg):
+    demos, model = peg
+    db = model.database
+    tolerance = model.settings.recognition.match_tolerance / 4.0
+    runs = leader_runs(db, tolerance)
+    _check_runs(db, runs, tolerance)
+    assert len(runs["first"]) < db.n_samples / 2  # much leader rest: runs compress it
+    # the leader's rest at the start of each demonstration is one run spanning it
+    for j, d in enumerate(demos):
+        v = np.linalg.norm(np.diff(d.arms["leader"].position, axis=0), axis=1)
+        rest_end = d.elapsed[int(np.argmax(v > 1e-9))]
+        assert rest_end > 0.5
+        r = np.flatnonzero((runs["demo"] == j) & (runs["lo"] == 0.0))
+        assert len(r) == 1 and runs["hi"][r[0]] >= rest_end - 1e-9
+        assert runs["speed"][r[0]] == 0.0
+
+
+# --------------------------------------------------------------------------------------
+# the recognizer on replays
+
+
+def _replay(recognizer, t, states):
+    k = len(t)
+    demo, phase, status, rate = np.zeros(k, int), np.zeros(k), np.zeros(k, int), np.zeros(k)
+    recognizer.reset()
+    for i in range(k):
+        r = recognizer.observe(t[i], states[i])
+        demo[i], phase[i], status[i], rate[i] = r.demo, r.phase, r.status, r.rate
+    return demo, phase, status, rate
+
+
+@pytest.fixture(scope="module")
+def endoscope():
+    demos = endoscope_task()
+    return demos, fit(demos)
+
+
+@pytest.mark.parametrize("task", ["peg", "endoscope"])
+def test_recognizer_on_clean_replays_of_every_demonstration(task, peg, endoscope):
+    demos, model = peg if task == "peg" else endoscope
+    recognizer = Recognizer(model.database, model.sample_period, model.settings.recognition)
+    for j, d in enumerate(demos):
+        # the demonstration's own leader samples, at its own 125 Hz
+        e = simulate_operator(demos, j, OperatorProfile(), rate=1.0 / model.sample_period)
+        demo, phase, status, _ = _replay(recognizer, e.t, e.states)
+        assert np.all(status[: model.settings.recognition.window - 1] == WAITING)
+        assert np.all(status[model.settings.recognition.window :] == TRACKING)
+        valid = e.t >= 0.5
+        distinct = distinct_mask(demos, e) & valid
+        assert distinct.sum() > 0.2 * len(e.t)
+        assert np.mean(demo[distinct] == j) >= 0.99, (d.label, np.mean(demo[distinct] == j))
+        observable = observable_mask(demos, e) & valid & (demo == j)
+        error = np.abs(phase - e.phase)[observable]
+        assert np.median(error) <= 0.003 and np.percentile(error, 95) <= 0.01, (d.label, np.median(error))
+
+
+def test_recognizer_keeps_its_memory_while_the_leader_is_far(peg):
+    demos, model = peg
+    recognizer = Recognizer(model.database, model.sample_period, model.settings.recognition)
+    e = simulate_operator(demos, 2, OperatorProfile(), rate=250.0)
+    far = e.states.copy()
+    away = (e.t >= 16.0) & (e.t < 17.0)
+    far[away, 1] -= 0.1
+    demo, phase, status, _ = _replay(recognizer, e.t, far)
+    inside = np.flatnonzero(away & (e.t >= 16.03))
+    assert np.all(status[inside] == UNKNOWN)
+    # far from every demonstration the answer stands still: neither demo nor time moves
+    assert np.all(demo[inside] == 2) and np.ptp(phase[inside]) == 0.0
+    after = e.t >= 17.1
+    assert np.all(status[after] == TRACKING) and np.all(demo[after] == 2)
+
+
+def test_recognizer_tempo_across_a_gap(peg):
+    demos, model = peg
+    recognizer = Recognizer(model.database, model.sample_period, model.settings.recognition)
+    e = simulate_operator(demos, 0, OperatorProfile(), rate=250.0)
+    keep = ~((e.t >= 14.0) & (e.t < 15.0))  # one second without samples, then a dwell (the leader rests)
+    t, states = e.t[keep], e.states[keep]
+    demo, phase, status, rate = _replay(recognizer, t, states)
+    after = (t >= 15.2) & (t < 17.0)
+    # the operator went on at 1x: the rate says so, and the phase does not run ahead of the operator
+    assert np.all(np.abs(rate[after] - 1.0) <= 0.1), rate[after].max()
+    assert np.max(phase[after] - e.phase[keep][after]) <= 0.01
+
+
+def test_recognizer_warm_up_leaves_no_trace(peg):
+    _, model = peg
+    recognizer = Recognizer(model.database, model.sample_period, model.settings.recognition)
+    r = recognizer.result
+    assert r.status == WAITING and r.updates == 0 and recognizer.observations.count == 0
+    assert np.all(r.sequence == -1) and recognizer.observations.last_time == -math.inf
