@@ -230,23 +230,36 @@ def _track_inputs(rng, db, runs, settings):
     durations = db.demo_durations
     t_track = rng.uniform(-0.1, 1.1, n_demos) * durations
     t_blind = rng.uniform(0.0, 2.0, n_demos) * (rng.random(n_demos) < 0.5)
+    # the end of the dwell a track is in (its own time elsewhere), and the run it was on (-1: none)
+    t_late = t_track + rng.uniform(0.0, 1.0, n_demos) * (rng.random(n_demos) < 0.5)
+    prev_run = np.full(n_demos, -1, np.int64)
+    for d in range(n_demos):
+        mine = np.flatnonzero(runs["demo"] == d)
+        if rng.random() < 0.8:
+            prev_run[d] = rng.choice(mine)
     v_track = rng.normal(0.0, 10.0, n_demos)
     v_track -= v_track.max()
     rate = float(rng.uniform(0.0, 2.0))
     dt = float(rng.choice([PERIOD, rng.uniform(0.0, 0.25)]))
+    tracks = (t_track, t_blind, t_late, prev_run, v_track, rate, dt)
     s = settings
     params = (
         PERIOD, s.forward_spread, s.backward_spread, s.tempo_uncertainty, -s.switch_cost, s.match_tolerance,
         _TIMING_HORIZON, s.tempo_speed,
     )  # fmt: skip
     current = int(rng.integers(0, n_demos))
-    return kept, kept_scores, y, t_track, t_blind, v_track, rate, dt, params, current
+    return kept, kept_scores, y, tracks, params, current
+
+
+#: The kernel's outputs, in order.
+OUTPUTS = ("t", "blind", "late", "v", "near", "run", "jumped", "time", "var", "summary")
 
 
 def _outputs(n_demos):
-    return [np.zeros(n_demos), np.zeros(n_demos), np.zeros(n_demos), np.zeros(n_demos),
-            np.zeros(n_demos, np.int64), np.zeros(n_demos, np.bool_), np.zeros(n_demos), np.zeros(n_demos),
-            np.zeros(3)]  # fmt: skip
+    out = [np.zeros(n_demos) for _ in OUTPUTS[:-1]] + [np.zeros(3)]
+    out[OUTPUTS.index("run")] = np.zeros(n_demos, np.int64)
+    out[OUTPUTS.index("jumped")] = np.zeros(n_demos, np.bool_)
+    return out
 
 
 @pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed: the compiled track kernel does not exist")
@@ -261,15 +274,12 @@ def test_track_kernel_matches_the_numpy_reference(seed, n_demos, n_arms):
     geometry = (db.n_arms, db.position_weight, db.orientation_weight, s.distance_weight)
     rng = np.random.default_rng(seed)
     for _ in range(5):
-        kept, scores, y, t_track, t_blind, v_track, rate, dt, params, current = _track_inputs(rng, db, runs, s)
+        kept, scores, y, tracks, params, current = _track_inputs(rng, db, runs, s)
         ref, fast = _outputs(db.n_demos), _outputs(db.n_demos)
-        _track_reference(kept, scores, *args, y, *geometry, t_track, t_blind, v_track, rate, dt, *params, current,
-                         *ref)  # fmt: skip
+        _track_reference(kept, scores, *args, y, *geometry, *tracks, *params, current, *ref)
         scratch = (np.zeros(db.n_demos), np.zeros(db.n_demos), np.zeros(db.n_demos), np.zeros(len(runs["first"])))
-        _TRACK_KERNEL(kept, scores, len(kept), *args, y, *geometry, t_track, t_blind, v_track, rate, dt, *params,
-                      current, *fast, *scratch)  # fmt: skip
-        names = ("t", "blind", "v", "near", "run", "jumped", "time", "var", "summary")
-        for name, a, b in zip(names, ref, fast):
+        _TRACK_KERNEL(kept, scores, len(kept), *args, y, *geometry, *tracks, *params, current, *fast, *scratch)
+        for name, a, b in zip(OUTPUTS, ref, fast):
             if a.dtype.kind == "f":
                 assert np.allclose(a, b, rtol=1e-12, atol=1e-12, equal_nan=True), (name, a, b)
                 assert np.array_equal(np.isinf(a), np.isinf(b)), name

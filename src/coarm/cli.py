@@ -251,17 +251,144 @@ COMMANDS["inspect"] = ("describe a model file: task, demonstrations, tree levels
                        _inspect_run)  # fmt: skip
 
 
+# -- coarm evaluate -------------------------------------------------------------------------------
+
+
+def _evaluate_args(p):
+    p.add_argument("--json", metavar="PATH", help="also write every number as JSON")
+    p.add_argument("--plots", metavar="DIR", help="also write comparison figures to this folder")
+    p.add_argument("--quick", action="store_true", help="three executions, no HMM baseline (seconds, for CI)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the built-in demonstrations and operators")
+    p.add_argument("--jigsaws", metavar="DIR", help="also evaluate leave-one-user-out on a JIGSAWS task folder")
+    p.add_argument("--peeling", metavar="FILE", help="also evaluate on the peeling recordings (.mat)")
+
+
+def _write_json(path, document):
+    import json
+
+    from .io import atomic_open
+
+    with atomic_open(path, "w") as f:
+        json.dump(document, f, indent=2, sort_keys=True, default=float)
+        f.write("\n")
+
+
+def _evaluate_run(args):
+    from . import evaluation
+
+    report, extra = evaluation.evaluate_builtin(
+        seed=args.seed, quick=args.quick, progress=lambda text: _say("evaluate", text)
+    )
+    print("## Follower on the built-in peg transfer (500 Hz operators, against the in-sync ground truth)\n")
+    print(evaluation.suite_table(report["suite"]))
+    print("\n## Recognition: coarm and the baselines\n")
+    print(evaluation.baselines_table(report["baselines"]))
+    for option, name in ((args.jigsaws, "evaluate_jigsaws"), (args.peeling, "evaluate_peeling")):
+        if option:
+            function = getattr(evaluation, name, None)
+            if function is None:
+                raise CoarmError(f"this coarm has no {name}")
+            result = function(option, progress=lambda text: _say("evaluate", text))
+            report[name.split("_", 1)[1]] = result
+            table = getattr(evaluation, name.split("_", 1)[1] + "_table", None)
+            if table is not None:
+                print(f"\n## {name.split('_', 1)[1]}\n")
+                print(table(result))
+    if args.plots:
+        import os
+
+        from . import plots
+
+        os.makedirs(args.plots, exist_ok=True)
+        plots.plot_metrics(report["suite"], os.path.join(args.plots, "metrics.png"))
+        _say("evaluate", f"figures in {args.plots}")
+    if args.json:
+        _write_json(args.json, report)
+        _say("evaluate", f"wrote {args.json}")
+    return 0
+
+
+COMMANDS["evaluate"] = (
+    "scenario metrics of the follower, its ablations and the recognition baselines (tables; JSON with --json)",
+    _evaluate_args,
+    _evaluate_run,
+)
+
+
+# -- coarm demo -----------------------------------------------------------------------------------
+
+
 def _demo_args(p):
     p.add_argument("-o", "--output", default="coarm-demo", help="folder for figures, metrics and report")
+    p.add_argument("--seed", type=int, default=0, help="seed of the demonstrations and operators")
 
 
-def _json_args(p):
-    p.add_argument("--json", metavar="PATH", help="also write the results as JSON")
+def _demo_run(args):
+    from .demo import run_demo
+
+    run_demo(args.output, seed=args.seed, progress=lambda text: _say("demo", text))
+    return 0
 
 
-_placeholder("demo", "the whole story on built-in data: demos, fit, run, plots, report", 6, _demo_args)
-_placeholder("evaluate", "scenario metrics, ablations and baselines", 6, _json_args)
-_placeholder("bench", "latency and build-time benchmarks", 4, _json_args)
+COMMANDS["demo"] = (
+    "the whole story on built-in data: peg-transfer demonstrations, fit, simulated operators, figures, report",
+    _demo_args,
+    _demo_run,
+)
+
+
+# -- coarm bench ----------------------------------------------------------------------------------
+
+
+def _scales(text):
+    try:
+        scales = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected scales like 1,10, got {text!r}") from None
+    if not scales or min(scales) < 1:
+        raise argparse.ArgumentTypeError(f"scales must be whole numbers >= 1, got {text!r}")
+    return scales
+
+
+def _bench_args(p):
+    p.add_argument("--json", metavar="PATH", help="also write the results as JSON (written atomically)")
+    p.add_argument("--quick", action="store_true", help="seconds instead of minutes (for tests and CI)")
+    p.add_argument("--soak", action="store_true",
+                   help="instead of the benchmarks, the soak run: a million ticks through one follower (minutes)")
+    p.add_argument("--soak-ticks", type=int, default=1_000_000, metavar="N", help="ticks of the soak run")
+    p.add_argument("--plots", metavar="DIR", help="write latency histograms (PNG) into this folder")
+    p.add_argument("--scale", type=_scales, default=(1, 10), metavar="1,10",
+                   help="database and search benchmarks at these multiples of the paper's size (default 1,10)")
+
+
+def _bench_run(args):
+    import json
+
+    from . import bench
+    from .io import atomic_open
+
+    if args.soak and args.soak_ticks < 10:
+        raise CoarmError(f"--soak-ticks must be at least 10, got {args.soak_ticks}")
+    samples, soak_samples = {}, {}
+    say = lambda text: _say("bench", text)  # noqa: E731
+    if args.soak:
+        results = bench.run_soak(args.soak_ticks, quick=args.quick, progress=say, samples=soak_samples)
+    else:
+        results = bench.run_benchmarks(scales=args.scale, quick=args.quick, progress=say, samples=samples)
+    print(bench.format_summary(results), flush=True)
+    if args.json:
+        with atomic_open(args.json, "w") as f:
+            json.dump(results, f, indent=1, allow_nan=False)
+            f.write("\n")
+        _say("bench", f"wrote {args.json}")
+    if args.plots:
+        for path in bench.plot_latencies(args.plots, samples, soak_samples or None):
+            _say("bench", f"wrote {path}")
+    return 0
+
+
+COMMANDS["bench"] = ("latency, build-time, real-time and soak benchmarks on the built-in peg transfer",
+                     _bench_args, _bench_run)  # fmt: skip
 
 
 #: Built-in tasks (coarm.scenarios.SCENARIOS; named here so that building the parser imports nothing heavy).
