@@ -1314,7 +1314,8 @@ class Recognition:
     status : int
         :data:`WAITING` (window not yet full), :data:`TRACKING`, or :data:`UNKNOWN`
         (the newest leader state is farther than ``unknown_distance`` from every
-        demonstrated leader state the search kept).
+        demonstrated leader state the search kept; ``demo``, ``time`` and the tracks
+        behind them then stand still, as through missing samples).
     updated : bool
         Whether the last observation produced a new answer (a new grid sample).
     demo : int
