@@ -251,6 +251,37 @@ def test_dmp_array_of_the_wrong_shape(arrays, tmp_path, member, make, words):
     expect_refused(path, *words)
 
 
+@pytest.mark.parametrize(
+    ("member", "make", "words"),
+    [
+        ("dmp.alpha_z", lambda a: a * 1.5, ["gains", "alpha_z 37.5"]),
+        ("dmp.beta_z", lambda a: a * 1e6, ["gains", "beta_z"]),
+        ("dmp.basis_width", lambda a: _set(a, 0, 1e-300), ["demo 0", "width 1e-300"]),
+        ("dmp.basis_width", lambda a: _set(a, 2, a[2] * 2.0), ["demo 2", "basis functions"]),
+        ("dmp.goal", lambda a: _set(a, (1, 0), 1e9), ["demo 1", "goal"]),
+        ("dmp.goal", lambda a: _set(a, (0, 2), a[0, 2] + 1e-3), ["demo 0", "goal"]),
+    ],
+    ids=["alpha", "beta", "tiny-width", "width", "goal-far", "goal-mm"],
+)
+def test_dmp_values_that_do_not_follow_from_the_settings(arrays, tmp_path, member, make, words):
+    # a tiny width sized the integrator's buffers beyond NumPy's largest; an altered goal is a jump
+    path = _write(tmp_path / "m.npz", _changed(arrays, **{member.replace(".", "__"): make(arrays[member])}))
+    expect_refused(path, *words)
+
+
+@pytest.mark.parametrize(
+    ("member", "index"),
+    [("db.sample_state", (5, 0)), ("db.node_mean", (3, 1)), ("dmp.sample_value", (3, 0)), ("dmp.weights", (0, 0)),
+     ("db.node_radius", 4)],
+)  # fmt: skip
+def test_numbers_beyond_any_physical_scale(arrays, tmp_path, member, index):
+    # refused, and without an overflow warning on the way (a RuntimeWarning fails this module)
+    path = _write(
+        tmp_path / "m.npz", _changed(arrays, **{member.replace(".", "__"): _set(arrays[member], index, 1e300)})
+    )
+    expect_refused(path, member, "1e+300")
+
+
 def test_demo_counts_of_database_and_dmps_differ(arrays, tmp_path):
     fewer = fit(synthetic_set((40, 44))).to_arrays()
     out = {k: (fewer[k] if k.startswith("dmp.") else v) for k, v in arrays.items()}
