@@ -120,7 +120,10 @@ def speed_factor(delta_delta, nu_min=0.1, k_negative=40.0, k_positive=1000.0):
     if np.ndim(delta_delta) == 0:
         dd = float(delta_delta)
         if dd > 0.0:
-            return math.exp(k_positive * dd) if k_positive * dd < 700.0 else math.inf
+            try:
+                return math.exp(k_positive * dd)
+            except OverflowError:  # where the array version overflows to inf too
+                return math.inf
         return math.exp(k_negative * dd + math.log1p(-nu_min)) + nu_min if nu_min < 1.0 else 1.0
     dd = np.asarray(delta_delta, dtype=float)
     with np.errstate(over="ignore"):
@@ -292,6 +295,8 @@ class Follower:
         self._status = STARTING
         self._started = False
         self._held_phase = 0.0
+        self._leader_phase = 0.0
+        self._last_step = [0.0, 0.0, 0.0]
         self.backward_ticks = 0
         self._read_out()
 
@@ -328,9 +333,15 @@ class Follower:
         if not t > self._t:
             self.backward_ticks += self._t > -math.inf
             return
-        dt = t - self._t if self._t > -math.inf else 0.0
-        self._t = t
         s = self.settings
+        dt = t - self._t if self._t > -math.inf else 0.0
+        if dt > s.missing_timeout:
+            # no tick at all for longer than a missing sample is bridged: the follower has stood at its
+            # last command all along, so it starts again from rest instead of covering the gap in one step
+            self._rate = 0.0
+            self._nu = NU_HALTED
+            dt = 0.0
+        self._t = t
         rec = self.recognizer.observe(t, leader_state)
         if self.recognizer.observations.last_time == t:
             self._t_valid = t
@@ -387,6 +398,14 @@ class Follower:
         else:
             rate = target
         rate = min(rate, self._rate_limit(lin, ang))
+        # the DMP step moves at the path speed of its end (semi-implicit Euler): allow for the growth of
+        # the path speed over this step, extrapolated along the path from the last step
+        last = self._last_step  # [path speeds lin, ang at its start, demonstration seconds it travelled]
+        d_lin, d_ang = lin - last[0], ang - last[1]
+        if last[2] > 1e-9 and (d_lin > 0.0 or d_ang > 0.0):
+            grow = rate * dt / last[2]
+            rate = min(rate, self._rate_limit(lin + max(d_lin, 0.0) * grow, ang + max(d_ang, 0.0) * grow))
+        last[0], last[1], last[2] = lin, ang, rate * dt
         self._rate = rate
         if s.synthesis == "dmp":
             self._nu = 1.0 / rate if rate > 1.0 / NU_HALTED else NU_HALTED
@@ -434,6 +453,7 @@ class Follower:
         j = rec.demo
         progress = nearest_progress(self.model.dmps, j, self._pose, rec.time, self.settings.projection_window)
         self.dmp.switch(j, progress)
+        self._last_step[2] = 0.0  # another path: no growth to extrapolate from
         self._leader_phase = rec.phase
 
     def _phase_out(self):
@@ -446,12 +466,8 @@ class Follower:
             self.dmp.read_pose(self._pose)
             self.dmp.read_velocity(self._velocity)
             self._scalars[:] = self.dmp.scalars
-            if not hasattr(self, "_leader_phase"):
-                self._leader_phase = 0.0
             return
         # the ablation: the demonstrated pose at the leader's phase, no dynamics in between
-        if not hasattr(self, "_leader_phase"):
-            self._leader_phase = 0.0
         j = self.dmp.demo if self._status == STARTING else self.recognizer.result.demo
         lin, _, q, _ = self.model.dmps.demonstrated(j, self._held_phase)
         self._pose[:, :3] = lin[0, : 3 * self.n_followers].reshape(-1, 3)

@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 
 from . import __version__
 from .database import DatabaseSettings, HierarchicalDatabase, database_from_demonstrations
 from .demonstrations import Task
-from .dmp import DMPSettings, FollowerDMPs, fit_follower_dmps
+from .dmp import DMPSettings, FollowerDMPs, basis_count, basis_width, fit_follower_dmps
 from .errors import ModelFileError, SettingsError
 from .follower import Follower, FollowerSettings
 from .io import read_npz, write_npz
@@ -29,6 +30,12 @@ from .recognition import RecognitionSettings
 MODEL_FORMAT = "coarm-model"
 #: Version of the archive layout; a loader refuses other versions.
 FORMAT_VERSION = 1
+
+#: Largest magnitude of any number in a model file: beyond it a number is damage. Metres, seconds,
+#: radians and their rates are far below, and so are the DMPs' forcing weights, the largest numbers a
+#: fit writes (they grow with tau^2: 4e8 on the 2-minute JIGSAWS trials, ~1e11 for an hour-long
+#: demonstration). Below it, squares and products on the control path cannot overflow.
+LARGEST = 1e15
 
 _SECTIONS = {
     "database": DatabaseSettings,
@@ -149,6 +156,28 @@ class Model:
             raise ModelFileError("the database's and the DMPs' demonstration durations differ")
         if not (self.sample_period > 0 and np.isfinite(self.sample_period)):
             raise ModelFileError(f"sample period {self.sample_period!r} is not a positive number")
+        # the DMPs' gains and basis functions follow from the fit settings: a file whose values do not
+        # (e.g. a corrupted width, which sizes the integrator's buffers) would make the integrator fail
+        ds = self.settings.dmp
+        if not all(math.isclose(a, b, rel_tol=1e-9) for a, b in ((dm.alpha_z, ds.alpha_z), (dm.beta_z, ds.beta_z))):
+            raise ModelFileError(
+                f"the DMPs' gains (alpha_z {dm.alpha_z:g}, beta_z {dm.beta_z:g}) are not those of the settings"
+                f" ({ds.alpha_z:g}, {ds.beta_z:g})"
+            )
+        # ... and each goal is its demonstration's last follower sample (an altered goal is a jump)
+        last = dm.sample_value[dm.sample_offset[1:] - 1]
+        if not np.array_equal(dm.goal, last):
+            j = int(np.flatnonzero(np.any(dm.goal != last, axis=1))[0])
+            raise ModelFileError(f"demo {j}: the DMPs' goal is not the demonstration's last follower sample")
+        for j, tau in enumerate(dm.duration):
+            n = int(dm.basis_offset[j + 1] - dm.basis_offset[j])
+            if n != basis_count(float(tau), ds) or not math.isclose(
+                dm.basis_width[j], basis_width(n, ds.basis_overlap), rel_tol=1e-9
+            ):
+                raise ModelFileError(
+                    f"demo {j}: the DMPs' {n} basis functions of width {dm.basis_width[j]:g} are not those the"
+                    " settings give"
+                )
 
     def __repr__(self):
         return (
@@ -251,10 +280,20 @@ class Model:
             raise
         except (ValueError, KeyError, TypeError, SettingsError) as e:
             raise ModelFileError(f"{source}: damaged model header or settings ({e})") from None
+        for key in sorted(arrays):
+            value = arrays[key]
+            if value.dtype.kind == "f" and value.size:
+                with np.errstate(invalid="ignore"):
+                    huge = np.isfinite(value) & (np.abs(value) > LARGEST)
+                if huge.any():
+                    raise ModelFileError(f"{source}: array {key} holds {float(value[huge][0])!r}, beyond {LARGEST:g}")
         try:
-            database = HierarchicalDatabase.from_arrays(arrays)
-            dmps = FollowerDMPs.from_arrays(arrays)
-            return cls(task, labels, period, database, dmps, settings)
+            # the checks refuse what is out of range; huge numbers must not also warn on the way (a second
+            # line on the user's stderr)
+            with np.errstate(all="ignore"):
+                database = HierarchicalDatabase.from_arrays(arrays)
+                dmps = FollowerDMPs.from_arrays(arrays)
+                return cls(task, labels, period, database, dmps, settings)
         except ModelFileError as e:
             raise ModelFileError(f"{source}: {e}") from None
 

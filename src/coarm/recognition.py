@@ -1188,17 +1188,18 @@ def _track_kernel(
             out_var[d] = np.inf
         if out_v[d] > top:
             top = out_v[d]
-    best = current
     nearest = np.inf
     for d in range(n_demos):
         if top > -np.inf:
             out_v[d] -= top
         if out_v[d] < 2.0 * jump:
             out_v[d] = 2.0 * jump
-        if out_v[d] > out_v[best]:
-            best = d
         if out_near[d] < nearest:
             nearest = out_near[d]
+    best = current  # only once every score is final: comparing with one not yet shifted broke ties
+    for d in range(n_demos):
+        if out_v[d] > out_v[best]:
+            best = d
     runner = -1
     for d in range(n_demos):
         if d != best and (runner < 0 or out_v[d] > out_v[runner]):
@@ -1313,7 +1314,8 @@ class Recognition:
     status : int
         :data:`WAITING` (window not yet full), :data:`TRACKING`, or :data:`UNKNOWN`
         (the newest leader state is farther than ``unknown_distance`` from every
-        demonstrated leader state the search kept).
+        demonstrated leader state the search kept; ``demo``, ``time`` and the tracks
+        behind them then stand still, as through missing samples).
     updated : bool
         Whether the last observation produced a new answer (a new grid sample).
     demo : int
@@ -1492,11 +1494,11 @@ class Recognizer:
         if new == 0 or not self.observations.ready:
             return r
         dt = self.observations.grid_time - self._last_grid if self._last_grid > -math.inf else self.period
-        self._last_grid = self.observations.grid_time
-        self._update(self.observations.window(), min(dt, self.settings.max_gap))
+        if self._update(self.observations.window(), min(dt, self.settings.max_gap), dt):
+            self._last_grid = self.observations.grid_time
         return r
 
-    def _update(self, window, dt):
+    def _update(self, window, dt, elapsed):
         s = self.settings
         res = self.search.search(window, copy=False)
         y = window[-1]
@@ -1515,17 +1517,30 @@ class Recognizer:
                 res.kept, res.kept_scores, *self._args, y, *self._geometry, *tracks, *self._params, self._demo,
                 *outputs,
             )  # fmt: skip
+        r = self.result
+        nearest = float(self._summary[2])
+        if nearest > s.unknown_distance and r.updates > 0:
+            # far from every demonstration the pose is no evidence about which one is under way or
+            # when: keep the tracks and the tempo as they were, as through missing samples, so the
+            # memory of the task survives (the tracks move on from there when the leader is back)
+            r.updated = True
+            r.status = UNKNOWN
+            r.distance = float(self._near[self._demo])
+            r.nearest = nearest
+            r.sequence[:] = res.sequence
+            r.score = res.score
+            return False
         # the new tracks become the current ones (swap buffers rather than copy)
         self._t, self._t_new = self._t_new, self._t
         self._blind, self._blind_new = self._blind_new, self._blind
         self._late, self._late_new = self._late_new, self._late
         self._run, self._run_new = self._run_new, self._run
         self._v, self._v_new = self._v_new, self._v
-        best, runner, nearest = int(self._summary[0]), int(self._summary[1]), float(self._summary[2])
-        r = self.result
+        best, runner = int(self._summary[0]), int(self._summary[1])
         r.switched = best != self._demo and r.updates > 0
         r.jumped = bool(self._jumped[best])
-        self._clock += dt
+        # the tempo is demonstration seconds per wall second: its clock runs unclamped across gaps
+        self._clock += elapsed
         if r.switched or r.jumped or self._run[best] < 0:
             self._tempo.restart()
         elif self._var[best] < math.inf:
@@ -1553,3 +1568,4 @@ class Recognizer:
         r.sequence[:] = res.sequence
         r.score = res.score
         r.status = TRACKING if nearest <= s.unknown_distance else UNKNOWN
+        return True
