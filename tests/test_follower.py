@@ -19,6 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from coarm import cli
+from coarm.compiled import HAVE_NUMBA
 from coarm.evaluation import distinct_mask
 from coarm.follower import (
     FOLLOWER_STATUS,
@@ -612,3 +613,42 @@ def test_a_run_starts_from_a_clean_slate(peg, steady, follower, clean):
                  "recognized", "node", "leader_time", "recognized_demo"):  # fmt: skip
         assert np.array_equal(getattr(again, name), getattr(fresh, name), equal_nan=True), name
         assert np.array_equal(getattr(again, name), getattr(clean, name)[:k], equal_nan=True), name
+
+
+def test_the_last_line_guard_holds_the_limits_through_a_fault(peg, steady):
+    """A fault inside the DMP state (a 1 m jump, then NaN) never reaches the command as a jump."""
+    _, model = peg
+    _, t, states = steady
+    follower = model.follower()
+    half = len(t) // 2
+    out = np.empty((len(t), 3))
+    for i in range(len(t)):
+        if i == half:
+            follower.dmp._state[0] += 1.0  # a numerical fault: the follower's x jumps by a metre
+        if i == half + 500:
+            follower.dmp._state[1] = np.nan  # and later turns non-finite
+        follower.step_into(t[i], states[i])
+        out[i] = follower.pose[0, :3]
+    assert np.isfinite(out).all()
+    step = np.linalg.norm(np.diff(out, axis=0), axis=1)
+    assert step.max() <= 0.25 * 0.002 * (1 + 1e-6) + 1e-12
+    assert follower.guarded_ticks > 0
+    assert model.follower().run(t, states).guarded_ticks == 0  # a sound model never needs it
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed: only the NumPy search exists")
+def test_nearest_progress_kernel_matches_the_numpy_search(peg):
+    from coarm.follower import nearest_progress
+
+    _, model = peg
+    dm = model.dmps
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        j = int(rng.integers(dm.n_demos))
+        row = dm.sample_value[int(rng.integers(len(dm.sample_value)))]
+        pose = np.concatenate([row[:3] + rng.normal(0, 0.003, 3), row[dm.n_linear : dm.n_linear + 4]])[None]
+        elapsed = float(rng.uniform(-1.0, 25.0))
+        window = float(rng.uniform(0.05, 4.0))
+        assert nearest_progress(dm, j, pose, elapsed, window, "numpy") == nearest_progress(
+            dm, j, pose, elapsed, window, "numba"
+        )

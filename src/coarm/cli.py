@@ -221,6 +221,8 @@ def _follow_run(args):
     notes = [f"{k} ticks in {elapsed:.2f} s ({span / elapsed if elapsed > 0 else float('inf'):.0f}x real time)"]
     if run.backward_ticks:
         notes.append(f"{run.backward_ticks} ticks ignored: time did not increase")
+    if run.guarded_ticks:
+        notes.append(f"{run.guarded_ticks} commands limited by the velocity guard (is the model damaged?)")
     if missing:
         notes.append(f"{missing} missing leader samples")
     holding = {name: n for name, n in held.items() if name.startswith("holding") and n}

@@ -54,6 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._settings import SettingsBase, setting
+from .compiled import jit
 from .dmp import DMPIntegrator
 from .geometry import POSE_SIZE, quaternion_angle, slerp
 from .recognition import TRACKING, UNKNOWN, WAITING, Recognizer
@@ -203,6 +204,9 @@ class FollowRun:
         Wall-clock time each :meth:`Follower.step_into` took.
     backward_ticks : int
         Ticks ignored because their time stamp did not increase.
+    guarded_ticks : int
+        Ticks where the last-line velocity guard had to limit the command
+        (zero for a sound model; see :meth:`Follower._guard`).
     labels : tuple of str
         Demonstration labels (``labels[demo]``).
     """
@@ -224,6 +228,7 @@ class FollowRun:
     recognized_demo: np.ndarray
     tick_seconds: np.ndarray
     backward_ticks: int
+    guarded_ticks: int
     labels: tuple
 
     @property
@@ -279,6 +284,8 @@ class Follower:
             dm.sample_value[off[j] : off[j + 1], : 3 * self.n_followers].reshape(-1, self.n_followers, 3)
             for j in range(dm.n_demos)
         ]
+        if self.dmp.backend == "numba":  # compile the switch's search now, not at the first switch
+            nearest_progress(dm, 0, self.dmp.pose, 0.0, s.projection_window, "numba")
         self._target_a = np.zeros((self.n_followers, 3))
         self._target_b = np.zeros((self.n_followers, 3))
         self.reset()
@@ -298,6 +305,7 @@ class Follower:
         self._leader_phase = 0.0
         self._last_step = [0.0, 0.0, 0.0]
         self.backward_ticks = 0
+        self.guarded_ticks = 0
         self._read_out()
 
     @property
@@ -367,7 +375,7 @@ class Follower:
             self._leader_phase = rec.phase
         target = self._target_rate(rec) if status == FOLLOWING else 0.0
         self._advance(dt, target, rec)
-        self._read_out()
+        self._read_out(dt)
 
     def _target_rate(self, rec):
         """The rate (``1/nu``) the speed law asks for this tick."""
@@ -451,7 +459,9 @@ class Follower:
     def _switch(self, rec):
         """Switch the DMPs to the recognized demonstration, continuing from the nearest follower pose."""
         j = rec.demo
-        progress = nearest_progress(self.model.dmps, j, self._pose, rec.time, self.settings.projection_window)
+        progress = nearest_progress(
+            self.model.dmps, j, self._pose, rec.time, self.settings.projection_window, self.dmp.backend
+        )
         self.dmp.switch(j, progress)
         self._last_step[2] = 0.0  # another path: no growth to extrapolate from
         self._leader_phase = rec.phase
@@ -461,9 +471,12 @@ class Follower:
             return min(max(self._held_phase, 0.0), 1.0)
         return min(max(self.dmp.progress, 0.0), 1.0)
 
-    def _read_out(self):
+    def _read_out(self, dt=0.0):
         if self.settings.synthesis == "dmp":
-            self.dmp.read_pose(self._pose)
+            if dt > 0.0:
+                self._guard(dt)
+            else:
+                self.dmp.read_pose(self._pose)
             self.dmp.read_velocity(self._velocity)
             self._scalars[:] = self.dmp.scalars
             return
@@ -474,6 +487,37 @@ class Follower:
         self._pose[:, 3:] = q[0]
         self._scalars[:] = lin[0, 3 * self.n_followers :]
         self._velocity[:] = 0.0
+
+    def _guard(self, dt):
+        """Copy the DMP pose to the command, never moving faster than the velocity limits allow.
+
+        The rate cap keeps a sound model within the limits on its own; this is the
+        last line for anything else (a damaged model, a numerical fault): the
+        command moves toward the DMP pose by at most ``max_linear_velocity * dt``
+        and ``max_angular_velocity * dt`` per tick, and never to a non-finite
+        pose. Ticks where it acted are counted in :attr:`guarded_ticks`.
+        """
+        v_max, w_max = self._limits
+        new = self.dmp.pose
+        out = self._pose
+        for a in range(self.n_followers):
+            p, q = new[a], out[a]
+            dx, dy, dz = p[0] - q[0], p[1] - q[1], p[2] - q[2]
+            step = math.sqrt(dx * dx + dy * dy + dz * dz)
+            dot = abs(p[3] * q[3] + p[4] * q[4] + p[5] * q[5] + p[6] * q[6])
+            angle = 2.0 * math.acos(min(dot, 1.0)) if dot == dot else math.inf
+            fine = step == step and (v_max <= 0.0 or step <= v_max * dt * (1.0 + 1e-6) + 1e-12)
+            fine = fine and (w_max <= 0.0 or angle <= w_max * dt * (1.0 + 1e-6) + 1e-12)
+            if fine:
+                out[a] = p
+                continue
+            self.guarded_ticks += 1
+            if not (step == step and angle < math.inf):
+                continue  # a non-finite pose: hold the last command
+            f = min(1.0, v_max * dt / step) if v_max > 0.0 and step > 0.0 else 1.0
+            out[a, :3] += f * (p[:3] - out[a, :3])
+            g = min(1.0, w_max * dt / angle) if w_max > 0.0 and angle > 0.0 else 1.0
+            out[a, 3:] = slerp(out[a, 3:], p[3:], g)
 
     # -- read-out ---------------------------------------------------------------------------
     @property
@@ -549,10 +593,12 @@ class Follower:
             out["recognized_demo"][i] = rec.demo
             if progress is not None and (i + 1) % 5000 == 0:
                 progress(i + 1, k)
-        return FollowRun(t=t, backward_ticks=self.backward_ticks, labels=self.labels, **out)
+        return FollowRun(
+            t=t, backward_ticks=self.backward_ticks, guarded_ticks=self.guarded_ticks, labels=self.labels, **out
+        )
 
 
-def nearest_progress(dmps, demo, poses, elapsed, window):
+def nearest_progress(dmps, demo, poses, elapsed, window, backend="numpy"):
     """Progress in a demonstration whose follower pose is nearest to given poses, near a time.
 
     Candidates are the demonstrated follower samples within ``window`` seconds of
@@ -569,6 +615,8 @@ def nearest_progress(dmps, demo, poses, elapsed, window):
         Seconds into the demonstration where the leader is.
     window : float
         Seconds.
+    backend : {"numpy", "numba"}
+        The compiled search where numba is installed, else the NumPy one.
 
     Returns
     -------
@@ -581,16 +629,65 @@ def nearest_progress(dmps, demo, poses, elapsed, window):
     b = lo + int(np.searchsorted(te, elapsed + window, side="right"))
     if b <= a:
         return float(min(max(elapsed / dmps.duration[demo], 0.0), 1.0))
-    n_arms, d = dmps.n_arms, dmps.n_linear
-    value = dmps.sample_value[a:b]
-    pos = value[:, : 3 * n_arms].reshape(-1, n_arms, 3)
-    quat = value[:, d:].reshape(-1, n_arms, 4)
+    if backend == "numba" and _NEAREST_KERNEL is not None:
+        best = _NEAREST_KERNEL(dmps.sample_value, dmps.sample_elapsed, a, b, poses, dmps.n_arms, dmps.n_linear, elapsed)
+    else:
+        best = _nearest_sample(dmps.sample_value, dmps.sample_elapsed, a, b, poses, dmps.n_arms, dmps.n_linear, elapsed)
+    return float(min(max(dmps.sample_elapsed[best] / dmps.duration[demo], 0.0), 1.0))
+
+
+#: Follower poses within this of the nearest one (m-equivalent) tie; the tie nearest the leader's time wins.
+_NEAREST_TIE = 1e-4
+
+
+def _nearest_sample(value, elapsed_all, a, b, poses, n_arms, d, elapsed):
+    """Index in ``a:b`` of the follower sample nearest to ``poses`` (NumPy reference of the kernel)."""
+    block = value[a:b]
+    pos = block[:, : 3 * n_arms].reshape(-1, n_arms, 3)
+    quat = block[:, d:].reshape(-1, n_arms, 4)
     dist = np.linalg.norm(pos - poses[None, :, :3], axis=2) + 0.03 * quaternion_angle(quat, poses[None, :, 3:])
     cost = dist.sum(axis=1)
-    # within 0.1 mm of the best counts as a tie: choose the time nearest the leader's
-    ties = np.flatnonzero(cost <= cost.min() + 1e-4)
-    best = ties[np.argmin(np.abs(dmps.sample_elapsed[a + ties] - elapsed))]
-    return float(min(max(dmps.sample_elapsed[a + best] / dmps.duration[demo], 0.0), 1.0))
+    ties = np.flatnonzero(cost <= cost.min() + _NEAREST_TIE)
+    return a + int(ties[np.argmin(np.abs(elapsed_all[a + ties] - elapsed))])
+
+
+def _nearest_sample_loops(value, elapsed_all, a, b, poses, n_arms, d, elapsed):
+    """:func:`_nearest_sample` as loops (compiled with numba): two passes, no allocation."""
+    best = np.inf
+    for i in range(a, b):
+        c = 0.0
+        for k in range(n_arms):
+            dx = value[i, 3 * k] - poses[k, 0]
+            dy = value[i, 3 * k + 1] - poses[k, 1]
+            dz = value[i, 3 * k + 2] - poses[k, 2]
+            o = d + 4 * k
+            dot = abs(
+                value[i, o] * poses[k, 3] + value[i, o + 1] * poses[k, 4] + value[i, o + 2] * poses[k, 5]
+                + value[i, o + 3] * poses[k, 6]
+            )  # fmt: skip
+            c += math.sqrt(dx * dx + dy * dy + dz * dz) + 0.03 * 2.0 * math.acos(min(dot, 1.0))
+        if c < best:
+            best = c
+    chosen, gap = a, np.inf
+    for i in range(a, b):
+        c = 0.0
+        for k in range(n_arms):
+            dx = value[i, 3 * k] - poses[k, 0]
+            dy = value[i, 3 * k + 1] - poses[k, 1]
+            dz = value[i, 3 * k + 2] - poses[k, 2]
+            o = d + 4 * k
+            dot = abs(
+                value[i, o] * poses[k, 3] + value[i, o + 1] * poses[k, 4] + value[i, o + 2] * poses[k, 5]
+                + value[i, o + 3] * poses[k, 6]
+            )  # fmt: skip
+            c += math.sqrt(dx * dx + dy * dy + dz * dz) + 0.03 * 2.0 * math.acos(min(dot, 1.0))
+        if c <= best + 1e-4 and abs(elapsed_all[i] - elapsed) < gap:
+            gap = abs(elapsed_all[i] - elapsed)
+            chosen = i
+    return chosen
+
+
+_NEAREST_KERNEL = jit(_nearest_sample_loops)
 
 
 __all__ = [
