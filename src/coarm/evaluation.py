@@ -464,3 +464,548 @@ def recognition_baselines(model, demos, executions, include_hmm=True, max_window
                 phase[k] = t_demo / model.durations[j]
             out.setdefault(method, {})[name] = _score_recognition(demos, execution, wticks[sel], demo, phase, seconds)
     return out
+
+
+# -- real recordings: held-out demonstrations against what the other arm actually did ------------
+#
+# The ground truth of a real recording is the follower arm's own recorded motion. A held-out
+# demonstration's leader stream goes through the follower fitted on the other demonstrations, and
+# every tick's follower pose is compared with where the recorded follower arm was at that tick. Two
+# baselines a user could write in ten lines frame the numbers: the training demonstrations' mean
+# follower pose at the same normalized time (told the true duration of the held-out one), and the
+# follower pose of the training sample whose leader pose is nearest the current leader pose.
+
+#: Settings changes for real recordings, chosen by physical meaning (not per data set or user).
+#: The paper's Discussion notes that cable-driven tools report their orientation poorly and
+#: proposes weighting orientation less in the pose distance. On JIGSAWS the held-out surgeon's
+#: right tool is within about 1 mm of some training sample's position almost always (median
+#: 1.1-1.5 mm per user), but the orientations of those samples differ by 20-28 degrees (median):
+#: wrists are held differently by different hands. With the default 0.03 m/rad that costs
+#: 10-15 mm of pose distance, and the leader is "unknown" (farther than 2 cm) on 16 % of the ticks;
+#: with 0.01 m/rad (1 rad on par with 1 cm, 25 degrees with 4.4 mm) on 1 %.
+REAL_DATA_SETTINGS = {"orientation_weight": 0.01}
+
+#: Follower variants of :func:`evaluate_held_out`: name -> settings changes on top of the base
+#: settings (fit-time changes, e.g. ``orientation_weight``, fit another model).
+REAL_VARIANTS = {"coarm": {}, "coarm-default-settings": {"orientation_weight": 0.03}}
+
+#: Names of the two baselines in the results.
+BASELINES = ("baseline-mean-pose", "baseline-nearest-sample")
+
+
+def demonstrated_states(demo, arms, elapsed):
+    """Recorded poses of some arms of a demonstration at given times, interpolated.
+
+    Positions are interpolated linearly, orientations by slerp between the
+    neighbouring samples; times outside the demonstration are clamped to its ends.
+
+    Parameters
+    ----------
+    demo : Demonstration
+    arms : sequence of str
+    elapsed : ndarray, shape (k,)
+        Seconds since the demonstration's first sample.
+
+    Returns
+    -------
+    ndarray, shape (k, 7 len(arms))
+    """
+    from .geometry import slerp
+
+    te = demo.elapsed
+    e = np.clip(np.asarray(elapsed, dtype=float), te[0], te[-1])
+    i = np.clip(np.searchsorted(te, e, side="right") - 1, 0, len(te) - 2)
+    f = (e - te[i]) / (te[i + 1] - te[i])
+    out = []
+    for a in arms:
+        p = demo.arms[a].pose
+        pos = p[i, :3] + f[:, None] * (p[i + 1, :3] - p[i, :3])
+        out.append(np.concatenate([pos, slerp(p[i, 3:], p[i + 1, 3:], f)], axis=1))
+    return np.concatenate(out, axis=1)
+
+
+def mean_pose_baseline(train, duration, t):
+    """Baseline (a): the training demonstrations' mean follower pose at the same normalized time.
+
+    At tick time ``t`` (normalized ``u = (t - t_0) / duration``, told the true
+    duration of the execution) every training demonstration ``j`` gives its
+    recorded follower pose at ``u tau_j``; the baseline is their mean: mean
+    positions, and per tick the normalized mean of the quaternions flipped into
+    the hemisphere of the first demonstration's.
+
+    Parameters
+    ----------
+    train : DemonstrationSet
+    duration : float
+        Seconds the execution lasts (its true duration).
+    t : ndarray, shape (k,)
+        Tick times, seconds.
+
+    Returns
+    -------
+    ndarray, shape (k, 7 A)
+        Follower states, arms in ``train.task.followers`` order.
+    """
+    arms = train.task.followers
+    t = np.asarray(t, dtype=float)
+    u = (t - t[0]) / float(duration)
+    states = np.stack([demonstrated_states(d, arms, u * d.duration) for d in train])  # (J, k, 7A)
+    out = np.empty(states.shape[1:])
+    for a in range(len(arms)):
+        o = 7 * a
+        out[:, o : o + 3] = states[:, :, o : o + 3].mean(axis=0)
+        q = states[:, :, o + 3 : o + 7]
+        sign = np.where(np.sum(q * q[:1], axis=2) < 0.0, -1.0, 1.0)
+        qm = np.sum(q * sign[..., None], axis=0)
+        norm = np.linalg.norm(qm, axis=1, keepdims=True)
+        # antipodal inputs can cancel: fall back to the first demonstration's orientation
+        out[:, o + 3 : o + 7] = np.where(norm > 1e-12, qm / np.maximum(norm, 1e-12), q[0])
+    return out
+
+
+def nearest_sample_baseline(train, leader_states, position_weight=1.0, orientation_weight=0.03, candidates=32):
+    """Baseline (b): the follower pose of the training sample whose leader pose is nearest.
+
+    A flat nearest-neighbour lookup over every training sample under the pose
+    distance of DESIGN §4.1 (``w_p |dp| + w_q angle``, summed over leader arms),
+    no memory. The ``candidates`` nearest in a Euclidean embedding (positions,
+    and quaternions of both signs scaled by ``2 w_q``) are re-ranked by the exact
+    distance.
+
+    Parameters
+    ----------
+    train : DemonstrationSet
+    leader_states : ndarray, shape (k, 7 L)
+        The execution's leader states (finite).
+    position_weight : float
+        Per metre.
+    orientation_weight : float
+        Metres per radian.
+    candidates : int
+
+    Returns
+    -------
+    ndarray, shape (k, 7 A)
+    """
+    from scipy.spatial import cKDTree
+
+    from .geometry import pose_distance
+
+    leaders, followers = train.task.leaders, train.task.followers
+    x = np.concatenate([d.state(leaders) for d in train])
+    y = np.concatenate([d.state(followers) for d in train])
+    n = len(leaders)
+    scale = np.tile(np.r_[[position_weight] * 3, [2.0 * orientation_weight] * 4], n)
+    # every combination of quaternion signs, so the embedding distance ignores them
+    signs = np.array(np.meshgrid(*[[1.0, -1.0]] * n, indexing="ij")).reshape(n, -1).T
+    emb = [x * scale * np.concatenate([np.r_[1.0, 1.0, 1.0, [sa] * 4] for sa in s]) for s in signs]
+    tree = cKDTree(np.concatenate(emb))
+    leader_states = np.asarray(leader_states, dtype=float)
+    k = min(int(candidates), len(x))
+    _, idx = tree.query(leader_states * scale, k=k)
+    idx = np.asarray(idx).reshape(len(leader_states), k) % len(x)
+    dist = pose_distance(x[idx], leader_states[:, None, :], position_weight, orientation_weight)
+    return y[idx[np.arange(len(idx)), np.argmin(dist, axis=1)]]
+
+
+def _execution_ticks(demo, rate, max_seconds):
+    """Tick times of a held-out demonstration: its own samples, or a uniform grid at ``rate`` Hz."""
+    te = demo.elapsed
+    end = te[-1] if max_seconds is None else min(te[-1], float(max_seconds))
+    if rate is None:
+        return te[te <= end + 1e-9]
+    return np.arange(0.0, end + 1e-9, 1.0 / float(rate))
+
+
+def _split_changes(base, changes):
+    """Full settings of a variant, and the key of the model it needs (its fit-time sections)."""
+    s = base.replace(**changes) if changes else base
+    return s, (s.database.to_json(), s.dmp.to_json())
+
+
+def evaluate_held_out(train, tests, settings=None, variants=None, rate=None, max_seconds=None, progress=None,
+                      keep_runs=False):  # fmt: skip
+    """Fit on some demonstrations, run others' leader streams through the follower, score every tick.
+
+    Each held-out demonstration's leader stream is fed to the follower at its own
+    time stamps (or, with ``rate``, interpolated onto a uniform control-rate
+    grid); the follower's poses are compared at every tick with the held-out
+    demonstration's recorded follower poses there, next to the two baselines
+    (:func:`mean_pose_baseline`, :func:`nearest_sample_baseline` with the
+    model's pose distance weights).
+
+    Parameters
+    ----------
+    train : DemonstrationSet
+    tests : sequence of Demonstration
+        Same task.
+    settings : Settings, optional
+        Base settings; default ``Settings().replace(**REAL_DATA_SETTINGS)``.
+    variants : dict of str to dict, optional
+        Follower variants: settings changes on top of ``settings``; default :data:`REAL_VARIANTS`.
+        Fit-time changes fit another model.
+    rate : float, optional
+        Control rate, Hz (default: the held-out demonstration's own samples).
+    max_seconds : float, optional
+        Run only the first seconds of each held-out demonstration (the baselines
+        are still told its true duration).
+    progress : callable, optional
+        ``progress(text)`` after every held-out demonstration.
+    keep_runs : bool
+        Keep every run and the baseline poses in the records (for plots).
+
+    Returns
+    -------
+    list of dict
+        One record per held-out demonstration: ``label``, ``t`` (k,), and
+        ``methods`` ``{name: {"position": (k,) m, "orientation": (k,) rad,
+        "status": (k,) int8 or None, "tick_seconds": (k,) or None}}``; with
+        ``keep_runs`` also ``truth`` (k, 7A), ``runs`` ``{variant: FollowRun}``
+        and ``baselines`` ``{name: (k, 7A)}``. The first record also holds
+        ``fit_seconds`` ``{variant: seconds}`` (each distinct model once).
+    """
+    from .model import Settings, fit
+
+    base = Settings().replace(**REAL_DATA_SETTINGS) if settings is None else settings
+    variants = REAL_VARIANTS if variants is None else variants
+    leaders, followers = train.task.leaders, train.task.followers
+    models, fit_seconds, followers_by_variant = {}, {}, {}
+    clock = time.perf_counter
+    for name, changes in variants.items():
+        s, key = _split_changes(base, changes)
+        if key not in models:
+            a = clock()
+            models[key] = fit(train, s)
+            fit_seconds[name] = clock() - a
+        followers_by_variant[name] = models[key].follower(settings=s.follower, recognition=s.recognition)
+    weights = (base.database.position_weight, base.database.orientation_weight)
+    records = []
+    for demo in tests:
+        ticks = _execution_ticks(demo, rate, max_seconds)
+        t = demo.t[0] + ticks
+        leader = demonstrated_states(demo, leaders, ticks)
+        truth = demonstrated_states(demo, followers, ticks)
+        rec = {"label": demo.label, "t": t, "methods": {}}
+        if keep_runs:
+            rec.update(truth=truth, runs={}, baselines={})
+        for name, follower in followers_by_variant.items():
+            run = follower.run(t, leader)
+            pos, ang = _pose_errors(run.states, truth)
+            rec["methods"][name] = {"position": pos, "orientation": ang, "status": run.status,
+                                    "tick_seconds": run.tick_seconds}  # fmt: skip
+            if keep_runs:
+                rec["runs"][name] = run
+        for name, poses in (
+            (BASELINES[0], mean_pose_baseline(train, demo.duration, t)),
+            (BASELINES[1], nearest_sample_baseline(train, leader, *weights)),
+        ):
+            pos, ang = _pose_errors(poses, truth)
+            rec["methods"][name] = {"position": pos, "orientation": ang, "status": None, "tick_seconds": None}
+            if keep_runs:
+                rec["baselines"][name] = poses
+        records.append(rec)
+        if progress is not None:
+            m = rec["methods"]
+            progress(f"  {demo.label}: " + ", ".join(
+                f"{n} {np.median(v['position']) * 1000:.1f} mm" for n, v in m.items()))  # fmt: skip
+    if records:
+        records[0]["fit_seconds"] = fit_seconds
+    return records
+
+
+def _error_stats(records, method):
+    pos = np.concatenate([r["methods"][method]["position"] for r in records])
+    ang = np.concatenate([r["methods"][method]["orientation"] for r in records])
+    out = {
+        "position_error_mm": {k: v for k, v in _stats(pos, 1000.0).items() if k in ("median", "p95")},
+        "orientation_error_deg": {k: v for k, v in _stats(ang, 180.0 / math.pi).items() if k in ("median", "p95")},
+        "ticks": int(len(pos)),
+    }
+    status = [r["methods"][method]["status"] for r in records]
+    if status[0] is not None:
+        st = np.concatenate(status)
+        out["holding_fraction"] = float(np.mean(st >= 2))
+        out["status_fraction"] = {
+            name: float(np.mean(st == i)) for i, name in enumerate(
+                ("starting", "following", "holding-unknown", "holding-missing", "holding-ambiguous"))
+        }  # fmt: skip
+    return out
+
+
+def summarize_held_out(records, groups=None):
+    """Error statistics per method, per group and overall (ticks pooled).
+
+    Parameters
+    ----------
+    records : list of dict
+        From :func:`evaluate_held_out` (any number of calls, concatenated).
+    groups : callable, optional
+        ``groups(label) -> str``: the group (e.g. the user) of a held-out
+        demonstration; default: each demonstration its own group.
+
+    Returns
+    -------
+    dict
+        ``{"overall": {method: stats}, "groups": {group: {method: stats}}}``,
+        stats ``position_error_mm`` and ``orientation_error_deg`` (``median``,
+        ``p95``), ``ticks``, and for coarm's variants ``holding_fraction``
+        (ticks holding, for any reason) and ``status_fraction``.
+    """
+    groups = (lambda label: label) if groups is None else groups
+    methods = list(records[0]["methods"])
+    by_group = {}
+    for r in records:
+        by_group.setdefault(groups(r["label"]), []).append(r)
+    return {
+        "overall": {m: _error_stats(records, m) for m in methods},
+        "groups": {g: {m: _error_stats(rs, m) for m in methods} for g, rs in sorted(by_group.items())},
+    }
+
+
+def _latency(records, method):
+    sec = [r["methods"][method]["tick_seconds"] for r in records if r["methods"][method]["tick_seconds"] is not None]
+    if not sec:
+        return None
+    s = np.concatenate(sec)
+    return {"median_us": float(np.median(s) * 1e6), "p99_us": float(np.percentile(s, 99) * 1e6), "ticks": len(s)}
+
+
+def format_held_out(summary, title=""):
+    """The tables of :func:`summarize_held_out` as text: one row per group and method."""
+    lines = [title] if title else []
+    head = f"{'group':<10} {'method':<26} {'pos med':>8} {'pos p95':>8} {'ang med':>8} {'ang p95':>8} {'held':>6}"
+    lines += [head, "-" * len(head)]
+    rows = list(summary["groups"].items()) + [("overall", summary["overall"])]
+    for g, methods in rows:
+        for m, s in methods.items():
+            held = f"{s['holding_fraction'] * 100:5.1f}%" if "holding_fraction" in s else "     -"
+            p, a = s["position_error_mm"], s["orientation_error_deg"]
+            lines.append(
+                f"{g:<10} {m:<26} {p['median']:8.1f} {p['p95']:8.1f} {a['median']:8.1f} {a['p95']:8.1f} {held}"
+            )
+    lines.append("(position error mm, orientation error degrees; median and 95th percentile over ticks)")
+    return "\n".join(lines)
+
+
+def _json_records(records):
+    """Per-demonstration medians (the JSON-able part of the records)."""
+    out = {}
+    for r in records:
+        out[r["label"]] = {m: {"position_error_mm_median": float(np.median(v["position"]) * 1000.0),
+                               "orientation_error_deg_median": float(np.degrees(np.median(v["orientation"]))),
+                               **({"holding_fraction": float(np.mean(v["status"] >= 2))}
+                                  if v["status"] is not None else {})}
+                           for m, v in r["methods"].items()}  # fmt: skip
+    return out
+
+
+def scale_report(demos, settings, run_demo=0, rate=None):
+    """Build time, model size and tick latency of a model fitted to a whole demonstration set.
+
+    Parameters
+    ----------
+    demos : DemonstrationSet
+    settings : Settings
+    run_demo : int
+        The demonstration whose leader stream is run for the latency (in-sample).
+    rate : float, optional
+        Control rate of that run, Hz (default: its own samples).
+
+    Returns
+    -------
+    dict
+        ``samples``, ``build_seconds`` (database and DMPs), ``levels``, ``nodes``,
+        ``last_level_nodes``, ``model_bytes`` (:meth:`Model.save`), ``tick_us``
+        (``median``, ``p99``) and ``ticks``.
+    """
+    import os
+    import tempfile
+
+    from .model import fit
+
+    a = time.perf_counter()
+    model = fit(demos, settings)
+    build = time.perf_counter() - a
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "model.npz")
+        model.save(path)
+        size = os.path.getsize(path)
+    demo = demos[run_demo]
+    ticks = _execution_ticks(demo, rate, None)
+    run = model.follower().run(demo.t[0] + ticks, demonstrated_states(demo, demos.task.leaders, ticks))
+    info = model.database.describe()
+    return {
+        "samples": int(demos.n_samples),
+        "demos": len(demos),
+        "build_seconds": float(build),
+        "levels": int(info["levels"]),
+        "nodes": int(info["nodes"]),
+        "last_level_nodes": int(info["last_level_nodes"]),
+        "model_bytes": int(size),
+        "tick_us": {
+            "median": float(np.median(run.tick_seconds) * 1e6),
+            "p99": float(np.percentile(run.tick_seconds, 99) * 1e6),
+        },  # fmt: skip
+        "ticks": int(len(run.t)),
+    }
+
+
+def evaluate_jigsaws(path, users=None, max_trials=None, max_seconds=None, settings=None, variants=None, rate=None,
+                     scale=True, progress=None, return_runs=False):  # fmt: skip
+    """Leave-one-user-out on a JIGSAWS task: the right tool leads, the left tool follows.
+
+    For each user, the model is fitted to the other users' trials and every
+    trial of the held-out user is run as an execution: its ``psm_right`` stream
+    (30 Hz, at its own time stamps, or interpolated to ``rate``) leads, and the
+    follower's ``psm_left`` poses are compared at every tick with what the
+    surgeon's left tool did, next to the baselines (:data:`BASELINES`).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        A JIGSAWS task folder, e.g. ``../shared/data/jigsaws/Knot_Tying``.
+    users : sequence of str, optional
+        Users taking part (default: all present); each is held out in turn.
+    max_trials : int, optional
+        At most this many trials per user (the first ones), for quick runs.
+    max_seconds : float, optional
+        Run only the first seconds of each held-out trial.
+    settings : Settings, optional
+        Default ``Settings().replace(**REAL_DATA_SETTINGS)``.
+    variants : dict of str to dict, optional
+        Default :data:`REAL_VARIANTS`.
+    rate : float, optional
+        Control rate, Hz.
+    scale : bool
+        Also fit the whole set once: build time, model size, tick latency (:func:`scale_report`).
+    progress : callable, optional
+        ``progress(text)``.
+    return_runs : bool
+        Also return the per-trial records with runs and baseline poses (for plots).
+
+    Returns
+    -------
+    result : dict
+        JSON-able: ``data``, ``protocol``, ``settings``, ``variants``,
+        ``summary`` (:func:`summarize_held_out`, grouped by user), ``trials``
+        (per-trial medians), ``fit_seconds`` (per held-out user), ``latency``
+        (per variant, all ticks), ``scale``.
+    records : list of dict
+        Only with ``return_runs``.
+    """
+    from .demonstrations import DemonstrationSet, Task
+    from .io import read_demonstrations
+    from .io.jigsaws import jigsaws_user
+    from .model import Settings
+
+    base = Settings().replace(**REAL_DATA_SETTINGS) if settings is None else settings
+    variants = REAL_VARIANTS if variants is None else variants
+    demos = read_demonstrations(path, format="jigsaws", task=Task(("psm_right",), ("psm_left",)))
+    by_user = {}
+    for d in demos:
+        by_user.setdefault(jigsaws_user(d.label), []).append(d)
+    if users is not None:
+        missing = sorted(set(users) - set(by_user))
+        if missing:
+            from .errors import InputError
+
+            raise InputError(
+                f"{path}: no trials of user(s) {', '.join(missing)} (present: {', '.join(sorted(by_user))})"
+            )
+        by_user = {u: by_user[u] for u in sorted(set(users))}
+    if max_trials is not None:
+        by_user = {u: ds[: int(max_trials)] for u, ds in by_user.items()}
+    selected = DemonstrationSet([d for ds in by_user.values() for d in ds], demos.task)
+    records, fit_seconds = [], {}
+    for u in by_user:
+        if progress is not None:
+            progress(f"user {u} held out: fitting on {sum(len(v) for k, v in by_user.items() if k != u)} trials")
+        train = DemonstrationSet([d for k, ds in by_user.items() if k != u for d in ds], demos.task)
+        recs = evaluate_held_out(train, by_user[u], base, variants, rate, max_seconds, progress, return_runs)
+        fit_seconds[u] = recs[0].pop("fit_seconds")
+        records += recs
+    summary = summarize_held_out(records, groups=jigsaws_user)
+    result = {
+        "data": {
+            "path": str(path),
+            "leaders": ["psm_right"],
+            "followers": ["psm_left"],
+            "trials": len(selected),
+            "users": list(by_user),
+            "samples": int(selected.n_samples),
+        },  # fmt: skip
+        "protocol": "leave-one-user-out; every tick of every held-out trial; errors against the recorded "
+        "psm_left pose at that tick (position mm, full rotation angle degrees), ticks pooled per user and overall",
+        "settings": base.to_dict(),
+        "variants": variants,
+        "summary": summary,
+        "trials": _json_records(records),
+        "fit_seconds": fit_seconds,
+        "latency": {m: _latency(records, m) for m in variants},
+    }
+    if scale:
+        if progress is not None:
+            progress(f"fitting all {len(selected)} trials ({selected.n_samples} samples) for build time and size")
+        result["scale"] = scale_report(selected, base, rate=rate)
+    return (result, records) if return_runs else result
+
+
+def evaluate_peeling(path, settings=None, variants=None, rate=None, max_seconds=None, progress=None,
+                     return_runs=False):  # fmt: skip
+    """Both ways on the peeling recordings: fit on one sequence, run the other; the active arm leads.
+
+    With one training sequence, baseline (a) is that sequence's passive-arm pose
+    at the same normalized time.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        ``proc-data-noObj.mat``.
+    settings, variants, rate, max_seconds, progress, return_runs
+        As for :func:`evaluate_jigsaws`.
+
+    Returns
+    -------
+    result : dict
+        JSON-able: ``data``, ``protocol``, ``settings``, ``variants``, ``summary``
+        (grouped by the held-out sequence), ``fit_seconds``, ``latency``.
+    records : list of dict
+        Only with ``return_runs``.
+    """
+    from .demonstrations import DemonstrationSet
+    from .io import read_demonstrations
+    from .model import Settings
+
+    base = Settings().replace(**REAL_DATA_SETTINGS) if settings is None else settings
+    variants = REAL_VARIANTS if variants is None else variants
+    demos = read_demonstrations(path, format="peeling")
+    if len(demos) < 2:
+        from .errors import InputError
+
+        raise InputError(f"{path}: the peeling evaluation needs two sequences, the file holds {len(demos)}")
+    records, fit_seconds = [], {}
+    for k, held_out in enumerate(demos):
+        train = DemonstrationSet([d for j, d in enumerate(demos) if j != k], demos.task)
+        if progress is not None:
+            progress(f"fit on {', '.join(train.labels)}, run {held_out.label}")
+        recs = evaluate_held_out(train, [held_out], base, variants, rate, max_seconds, progress, return_runs)
+        fit_seconds[held_out.label] = recs[0].pop("fit_seconds")
+        records += recs
+    result = {
+        "data": {
+            "path": str(path),
+            "leaders": list(demos.task.leaders),
+            "followers": list(demos.task.followers),
+            "sequences": demos.labels,
+            "durations_s": [float(x) for x in demos.durations],
+            "samples": int(demos.n_samples),
+        },  # fmt: skip
+        "protocol": "fit on one sequence, run the other (both ways); every tick; errors against the recorded "
+        "passive-arm pose at that tick (position mm, full rotation angle degrees); groups are held-out sequences",
+        "settings": base.to_dict(),
+        "variants": variants,
+        "summary": summarize_held_out(records),
+        "fit_seconds": fit_seconds,
+        "latency": {m: _latency(records, m) for m in variants},
+    }
+    return (result, records) if return_runs else result
