@@ -97,6 +97,25 @@ class FollowerSettings(SettingsBase):
     projection_window: float = setting(
         3.0, "on a switch, look this far around the leader's time for the nearest follower pose", unit="s", low=0.0
     )
+    # -- statistical generalization between demonstrations (coarm.generalization.BlendFollower) --
+    generalization: str = setting(
+        "none", "follower motion: the recognized demonstration's DMP, or a blend of the best-aligned ones' DMPs",
+        choices=("none", "blend"),
+    )  # fmt: skip
+    blend_demos: int = setting(8, "most demonstrations in a blend", unit="demos", low=1)
+    blend_ratio: float = setting(
+        0.5, "a demonstration whose alignment costs (1 + this) times the best one's weighs 1/e as much",
+        low=0.0, low_open=True,
+    )  # fmt: skip
+    blend_memory: float = setting(
+        2.0, "the alignment cost weighs the whole history and, equally, the last this many seconds", unit="s",
+        low=0.0,
+    )  # fmt: skip
+    blend_smoothing: float = setting(0.3, "time constant of the blend weights", unit="s", low=0.0)
+    blend_horizon: float = setting(
+        10.0, "the alignment's best match moves at most this far per leader sample", unit="demo s", low=0.0,
+        low_open=True,
+    )  # fmt: skip
 
 
 def speed_factor(delta_delta, nu_min=0.1, k_negative=40.0, k_positive=1000.0):

@@ -188,6 +188,11 @@ class Model:
             s = s.replace(**changes)
             settings = s.follower if settings is None else settings
             recognition = s.recognition if recognition is None else recognition
+        follower_settings = self.settings.follower if settings is None else settings
+        if follower_settings.generalization == "blend":
+            from .generalization import BlendFollower
+
+            return BlendFollower(self, settings=settings, recognition=recognition)
         return Follower(self, settings=settings, recognition=recognition)
 
     # -- persistence --------------------------------------------------------------------------
