@@ -1,0 +1,564 @@
+"""Statistical generalization between demonstrations: a follower that blends several of them.
+
+The paper's Discussion proposes interpolating between encoded demonstrations
+instead of replaying the one recognized. Replaying one demonstration reproduces
+that demonstrator's follower motion; when the operator is not one of the
+demonstrators (another surgeon, another hand), no single demonstration is
+right, and across surgeons the best predictor of the follower is an average of
+several demonstrations, each taken at the point of *its own* timeline that
+matches what the operator has done so far.
+
+Two parts:
+
+* :class:`DemonstrationAligner` aligns the leader's history with every
+  demonstration's leader path at once, online: per demonstration an open-end
+  dynamic time warping (DTW) column, updated with every new resampled leader
+  sample inside a band of ``horizon`` demonstration seconds around the
+  previous best match. It gives, per demonstration ``j``, the time ``t_j``
+  reached in it, the alignment cost ``c_j`` (mean pose distance along the best
+  warping path, metres-equivalent: the recognition score), and the operator's
+  tempo ``r_j`` relative to it (demo seconds per second).
+* :class:`BlendFollower` runs one DMP per blended demonstration, each at its
+  own progress, kept in step with its ``t_j`` by the paper's speed law (with
+  the tempo fed forward), and commands their weighted mean. Weights are
+  ``exp(-(c_j - c_min) / (blend_ratio c_min))`` over the ``blend_demos``
+  best-aligned demonstrations, relative to how well the best one matches (an
+  operator who replays a demonstration gets that one), low-passed over
+  ``blend_smoothing`` seconds, so that the blend changes smoothly. A
+  demonstration entering the blend starts its DMP at its aligned point with
+  weight zero: nothing jumps.
+
+The hierarchical database's recognizer still runs beside it: it decides when
+the leader is far from every demonstration (the follower holds) and reports
+the recognized demonstration. It is selected with the follower setting
+``generalization="blend"`` (``model.follower(generalization="blend")``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .compiled import jit, resolve_backend
+from .dmp import DMPIntegrator
+from .follower import (
+    FOLLOWING,
+    HOLDING_MISSING,
+    HOLDING_UNKNOWN,
+    NU_HALTED,
+    STARTING,
+    Follower,
+    speed_factor,
+)
+from .geometry import POSE_SIZE
+from .recognition import UNKNOWN, WAITING
+
+#: Blend weights below this (with no target weight) drop their demonstration from the blend.
+_DROP_WEIGHT = 1e-4
+
+
+def demonstration_leader_paths(database):
+    """Every demonstration's leader samples in time order, from the database's sorted arrays.
+
+    Parameters
+    ----------
+    database : HierarchicalDatabase
+
+    Returns
+    -------
+    states : ndarray, shape (m, 7 L)
+        Demonstration after demonstration, each in time order.
+    elapsed : ndarray, shape (m,)
+        Seconds since the start of its demonstration.
+    offsets : ndarray of int64, shape (J + 1,)
+        Demonstration ``j`` is rows ``offsets[j]:offsets[j + 1]``.
+    """
+    order = np.lexsort((database.sample_elapsed, database.sample_demo))
+    demo = database.sample_demo[order]
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(demo, minlength=database.n_demos))]).astype(np.int64)
+    return (
+        np.ascontiguousarray(database.sample_state[order], dtype=np.float64),
+        np.ascontiguousarray(database.sample_elapsed[order], dtype=np.float64),
+        offsets,
+    )
+
+
+def _align_numpy(y, states, offsets, n_arms, wp, wq, cost, lo, hi, best, n_obs, band, max_step, penalty, pref,
+                 out_cost, out_local):  # fmt: skip
+    """One DTW column update for every demonstration (NumPy reference of :func:`_align_loops`).
+
+    ``cost[offsets[j] + m]`` holds, over demonstration ``j``'s current band
+    ``[lo_j, hi_j)``, the cumulative cost ``D(m)`` of the best warping path from
+    both starts to the newest observation matched with sample ``m``. Every
+    observation is matched once; between two observations the demonstration
+    advances ``k = 0 .. max_step`` samples, at the cost ``penalty |k - pref_j|``
+    (``pref_j``: the step the operator's tempo predicts; a change of tempo costs
+    a little, so that where the demonstrated leader dwells the match advances
+    at the operator's tempo, and waits at the end of the dwell):
+
+        D_new(m) = d(y, x_m) + min_k D_old(m - k) + penalty |k - pref_j|
+
+    The new band is ``band`` samples either side of the previous best end
+    (the first observation matches the start). ``out_cost`` is the best
+    ``D / (n_obs + 1)`` (mean distance per observation), ``out_local`` the
+    distance of the newest observation at the best end.
+    """
+    o = y.reshape(n_arms, POSE_SIZE)
+    for j in range(len(offsets) - 1):
+        start, n_j = int(offsets[j]), int(offsets[j + 1] - offsets[j])
+        if n_obs == 0:
+            new_lo, new_hi = 0, 1
+        else:
+            new_lo, new_hi = max(0, int(best[j]) - band), min(n_j, int(best[j]) + band + 1)
+        m = np.arange(new_lo, new_hi)
+        s = states[start + m].reshape(len(m), n_arms, POSE_SIZE)
+        dp = np.sqrt(np.sum((s[:, :, :3] - o[None, :, :3]) ** 2, axis=-1))
+        dot = np.minimum(np.abs(np.sum(s[:, :, 3:] * o[None, :, 3:], axis=-1)), 1.0)
+        c = np.sum(wp * dp + wq * 2.0 * np.arccos(dot), axis=-1)
+        if n_obs == 0:
+            d = c.copy()
+        else:
+            old = np.full(n_j + max_step, np.inf)  # old[max_step + i] = D_old(i)
+            old[max_step + lo[j] : max_step + hi[j]] = cost[start + lo[j] : start + hi[j]]
+            pred = np.full(len(m), np.inf)
+            for k in range(max_step + 1):
+                pred = np.minimum(pred, old[max_step + m - k] + penalty * abs(k - pref[j]))
+            d = c + pred
+        cost[start + new_lo : start + new_hi] = d
+        i = int(np.argmin(d))
+        lo[j], hi[j], best[j] = new_lo, new_hi, new_lo + i
+        out_cost[j] = d[i] / (n_obs + 1.0)
+        out_local[j] = c[i]
+
+
+def _align_loops(y, states, offsets, n_arms, wp, wq, cost, lo, hi, best, n_obs, band, max_step, penalty, pref,
+                 out_cost, out_local):  # fmt: skip
+    """One DTW column update for every demonstration, as loops (compiled with numba).
+
+    Cells are visited from the top of the band down, so each reads the previous
+    column below it before it is overwritten: no second buffer.
+    """
+    for j in range(offsets.shape[0] - 1):
+        start = offsets[j]
+        n_j = offsets[j + 1] - start
+        if n_obs == 0:
+            new_lo = 0
+            new_hi = 1
+        else:
+            new_lo = max(0, best[j] - band)
+            new_hi = min(n_j, best[j] + band + 1)
+        old_lo = lo[j]
+        old_hi = hi[j]
+        top = np.inf
+        arg = new_lo
+        arg_local = np.inf
+        for m in range(new_hi - 1, new_lo - 1, -1):
+            r = start + m
+            c = 0.0
+            for a in range(n_arms):
+                o = POSE_SIZE * a
+                dx = states[r, o] - y[o]
+                dy = states[r, o + 1] - y[o + 1]
+                dz = states[r, o + 2] - y[o + 2]
+                dot = abs(
+                    states[r, o + 3] * y[o + 3] + states[r, o + 4] * y[o + 4]
+                    + states[r, o + 5] * y[o + 5] + states[r, o + 6] * y[o + 6]
+                )  # fmt: skip
+                c += wp * math.sqrt(dx * dx + dy * dy + dz * dz) + wq * 2.0 * math.acos(min(dot, 1.0))
+            if n_obs == 0:
+                v = c
+            else:
+                pred = np.inf
+                for k in range(max_step + 1):
+                    i = m - k
+                    if i < old_lo:
+                        break
+                    if i < old_hi:
+                        p = cost[start + i] + penalty * abs(k - pref[j])
+                        if p < pred:
+                            pred = p
+                v = c + pred
+            cost[r] = v
+            # ties go to the earlier sample, as in the NumPy reference (cells are visited downward)
+            if v <= top:
+                top = v
+                arg = m
+                arg_local = c
+        lo[j] = new_lo
+        hi[j] = new_hi
+        best[j] = arg
+        out_cost[j] = top / (n_obs + 1.0)
+        out_local[j] = arg_local
+
+
+_ALIGN_KERNEL = jit(_align_loops)
+
+
+#: Seconds of matched times the tempo is fitted to (least squares): long enough to average the
+#: jitter of single matches (a sample or two, more under sensor noise), short against a change of pace.
+ALIGNMENT_TEMPO_WINDOW = 1.0
+#: Cost of a change of tempo, per observation (metres-equivalent): far below any pose distance
+#: that tells motions apart, above the differences between the samples of a dwell.
+TEMPO_PENALTY = 1e-4
+
+
+class DemonstrationAligner:
+    """Online alignment of the leader's history with every demonstration's leader path (banded open-end DTW).
+
+    The alignment starts at the start of every demonstration (the execution
+    starts with the task) and may end anywhere: after each new leader sample it
+    reports, per demonstration, the time of the best end of a warping path from
+    both starts to the newest leader sample. Between two samples a path advances
+    0 to ``ceil(max_rate)`` demonstration samples (the operator may go up to
+    ``max_rate`` times the demonstrated speed, or stop), paying
+    ``tempo_penalty`` per sample off the step that the measured tempo predicts
+    (a fractional tempo is spread over the updates, as a line is drawn on a
+    pixel grid); where the demonstrated leader dwells and its pose cannot tell
+    the time, the match therefore moves on at the operator's tempo, to the end
+    of the dwell, and waits there for the leader to move on. The band keeps the
+    work per update at ``J (2 horizon / period + 1)`` pose distances.
+
+    Parameters
+    ----------
+    database : HierarchicalDatabase
+    period : float
+        Seconds between the leader samples given to :meth:`update` (the database's sample period).
+    horizon : float
+        Band half-width, demonstration seconds: how far the best end may move per update.
+    tempo_window : float
+        Seconds over which the tempo is measured (least-squares slope of the matched times).
+    max_rate : float
+        Largest tempo believed, demo seconds per second.
+    memory : float
+        Time constant of :attr:`recent`, seconds.
+    tempo_penalty : float
+        Metres-equivalent per sample.
+    backend : str
+        ``"auto"``, ``"numpy"`` or ``"numba"``.
+
+    Attributes
+    ----------
+    time : ndarray, shape (J,)
+        Seconds into each demonstration at the best match of the newest sample.
+    cost : ndarray, shape (J,)
+        Mean pose distance per observation along each best path (metres-equivalent);
+        ``inf`` before the first update.
+    recent : ndarray, shape (J,)
+        The distance of the newest observation at the best end, low-passed over ``memory`` seconds.
+    tempo : ndarray, shape (J,)
+        Demonstration seconds travelled per second over the last ``tempo_window``, in ``[0, max_rate]``.
+    updates : int
+    """
+
+    def __init__(self, database, period, horizon=10.0, tempo_window=ALIGNMENT_TEMPO_WINDOW, max_rate=4.0, memory=2.0,
+                 tempo_penalty=TEMPO_PENALTY, backend="auto"):  # fmt: skip
+        self.states, self.elapsed, self.offsets = demonstration_leader_paths(database)
+        self.n_demos = len(self.offsets) - 1
+        self.period = float(period)
+        self.band = max(int(round(float(horizon) / self.period)), 1)
+        self.max_rate = float(max_rate)
+        self.max_step = max(int(math.ceil(self.max_rate)), 1)
+        self.penalty = float(tempo_penalty)
+        self.memory = float(memory)
+        self.backend = resolve_backend(backend)
+        self._geometry = (database.n_arms, float(database.position_weight), float(database.orientation_weight))
+        n = self.n_demos
+        self._cost = np.full(len(self.states), np.inf)
+        self._lo = np.zeros(n, np.int64)
+        self._hi = np.zeros(n, np.int64)
+        self._best = np.zeros(n, np.int64)
+        self._pref = np.zeros(n, np.int64)
+        self._travel = np.zeros(n)
+        self.cost = np.full(n, np.inf)
+        self.local = np.full(n, np.inf)
+        self.recent = np.full(n, np.inf)
+        self.time = np.zeros(n)
+        self.tempo = np.zeros(n)
+        self._scratch = np.zeros(n)
+        self._h = max(int(round(float(tempo_window) / self.period)), 1)
+        self._ring = np.zeros((self._h + 1, n))
+        self._ring_t = np.zeros(self._h + 1)
+        self._dt = np.zeros(self._h + 1)
+        self.reset()
+        if self.backend == "numba":
+            self.update(self.states[0], 0.0)  # compile now, never on the control path
+            self.reset()
+
+    def reset(self):
+        """Forget the leader's history."""
+        self._cost[:] = np.inf
+        self._lo[:] = 0
+        self._hi[:] = 0
+        self._best[:] = 0
+        self.cost[:] = np.inf
+        self.local[:] = np.inf
+        self.recent[:] = np.inf
+        self.time[:] = 0.0
+        self.tempo[:] = 0.0
+        self._travel[:] = 0.0
+        self._pref[:] = 0
+        self.updates = 0
+        self._t = -math.inf
+
+    def update(self, state, t):
+        """Align one more leader sample.
+
+        Parameters
+        ----------
+        state : ndarray, shape (7 L,)
+            The newest (resampled) leader state, finite.
+        t : float
+            Its time, seconds (for the tempo and the memory).
+        """
+        # the step the tempo predicts, its fraction carried over (samples per update = demo s per s)
+        np.floor(self._travel, out=self.time)
+        self._travel += self.tempo
+        np.floor(self._travel, out=self._scratch)
+        np.subtract(self._scratch, self.time, out=self._scratch)
+        self._pref[:] = self._scratch
+        self._travel -= self.time
+        args = (state, self.states, self.offsets, *self._geometry, self._cost, self._lo, self._hi, self._best,
+                self.updates, self.band, self.max_step, self.penalty, self._pref, self.cost, self.local)  # fmt: skip
+        if self.backend == "numba":
+            _ALIGN_KERNEL(*args)
+        else:
+            _align_numpy(*args)
+        np.take(self.elapsed, self.offsets[:-1] + self._best, out=self.time)
+        if self.updates == 0 or self.memory <= 0.0:
+            self.recent[:] = self.local
+        else:
+            f = 1.0 - math.exp(-max(t - self._t, 0.0) / self.memory)
+            self.recent += f * (self.local - self.recent)
+        self._t = t
+        slot = self.updates % (self._h + 1)
+        self._ring[slot] = self.time
+        self._ring_t[slot] = t
+        self.updates += 1
+        n = min(self.updates, self._h + 1)
+        if n > 1:
+            # least-squares slope of the matched times over the window: robust to the jitter of single matches
+            tt = self._ring_t[:n]
+            dt = self._dt[:n]
+            np.subtract(tt, tt.mean(), out=dt)
+            var = float(np.dot(dt, dt))
+            if var > 0.0:
+                np.dot(dt, self._ring[:n], out=self.tempo)
+                self.tempo /= var
+                np.clip(self.tempo, 0.0, self.max_rate, out=self.tempo)
+
+
+class BlendFollower(Follower):
+    """The follower with ``generalization="blend"``: a weighted mean of several demonstrations' DMPs.
+
+    Same interface as :class:`~coarm.follower.Follower` (``step``, ``step_into``,
+    ``run``, ``reset``). Each blended demonstration ``j`` has its own DMP
+    integrator, progress ``delta~_j`` and rate; the speed law of the paper
+    (``FollowerSettings`` ``nu_min``, ``k_negative``, ``k_positive``, with
+    ``feedforward`` of the aligner's tempo ``r_j``) keeps ``delta~_j`` in step
+    with the aligned phase ``t_j / tau_j``; the rates obey ``rate_slew`` and the
+    velocity limits per demonstration. The command is the weighted mean (positions,
+    scalars and velocities averaged; quaternions sign-aligned, averaged,
+    normalized). When the recognizer finds the leader far from every
+    demonstration or the stream missing, every rate slews to zero and the weights
+    freeze: the follower holds.
+
+    In the :class:`~coarm.follower.FollowRun` of :meth:`run`, ``demo``,
+    ``phase``, ``leader_phase``, ``nu`` and ``rate`` describe the heaviest
+    demonstration of the blend; :attr:`weights` gives the whole blend.
+    """
+
+    def __init__(self, model, settings=None, recognition=None):
+        super().__init__(model, settings, recognition)
+        s = self.settings
+        r = self.recognizer.settings
+        self.aligner = DemonstrationAligner(
+            model.database, model.sample_period, s.blend_horizon, ALIGNMENT_TEMPO_WINDOW, r.max_rate, s.blend_memory,
+            backend=model.settings.dmp.backend,
+        )  # fmt: skip
+        self._cost_floor = r.match_tolerance
+        n = model.dmps.n_demos
+        self._integrators = [DMPIntegrator(model.dmps, model.settings.dmp, demo=j) for j in range(n)]
+        self._w = np.zeros(n)
+        self._target = np.zeros(n)
+        self._rates = np.zeros(n)
+        self._active = np.zeros(n, bool)
+        self._order = np.zeros(n, np.int64)
+        self._score = np.zeros(n)
+        self._reference = np.zeros((self.n_followers, 4))
+        self._blend_ready = True
+        self.reset()
+
+    @property
+    def weights(self):
+        """ndarray, shape (J,): the current blend weights (sum 1; a view)."""
+        return self._w
+
+    def reset(self):
+        """Start afresh: the first demonstration's start, holding; alignment forgotten."""
+        if not getattr(self, "_blend_ready", False):
+            super().reset()
+            return
+        self.aligner.reset()
+        for j, integ in enumerate(self._integrators):
+            integ.reset(j, 0.0)
+        self._w[:] = 0.0
+        self._w[0] = 1.0
+        self._target[:] = 0.0
+        self._rates[:] = 0.0
+        self._active[:] = False
+        self._active[0] = True
+        self._lead = 0
+        self.dmp = self._integrators[0]
+        super().reset()
+        self.dmp = self._integrators[0]
+
+    def step_into(self, t, leader_state):
+        """Advance one tick; read the result from :attr:`pose`, :attr:`scalars`, :attr:`weights`."""
+        if not t > self._t:
+            self.backward_ticks += self._t > -math.inf
+            return
+        dt = t - self._t if self._t > -math.inf else 0.0
+        self._t = t
+        s = self.settings
+        rec = self.recognizer.observe(t, leader_state)
+        obs = self.recognizer.observations
+        if obs.last_time == t:
+            self._t_valid = t
+        if rec.updated:
+            self.aligner.update(obs.newest, obs.grid_time)
+            self._set_targets()
+        if rec.status == WAITING:
+            status = STARTING if not self._started else HOLDING_MISSING
+        elif t - self._t_valid > s.missing_timeout:
+            status = HOLDING_MISSING
+        elif rec.status == UNKNOWN:
+            status = HOLDING_UNKNOWN
+        else:
+            status = FOLLOWING
+            self._started = True
+        self._status = status
+        if dt > 0.0:
+            if status == FOLLOWING:
+                self._blend_weights(dt)
+            self._advance_all(dt, status == FOLLOWING)
+        self._read_out()
+
+    def _set_targets(self):
+        """Target weights from the alignment costs of the ``blend_demos`` best-aligned demonstrations.
+
+        A demonstration's cost ``c_j`` is the mean of its whole-history mean
+        distance and its recent distance (:class:`DemonstrationAligner`); its
+        weight is ``exp(-(c_j - c_min) / (blend_ratio max(c_min, match_tolerance)))``:
+        relative to how well the best one matches, so that an operator who
+        replays a demonstration gets that one (the others cost many times more),
+        while an operator matched by none gets a blend of those nearly as good.
+        """
+        s = self.settings
+        al = self.aligner
+        score = self._score
+        np.add(al.cost, al.recent, out=score)
+        score *= 0.5
+        order = self._order
+        order[:] = np.argsort(score, kind="stable")
+        self._target[:] = 0.0
+        c0 = score[order[0]]
+        if not math.isfinite(c0):
+            return
+        scale = s.blend_ratio * max(c0, self._cost_floor)
+        total = 0.0
+        for k in range(min(s.blend_demos, len(order))):
+            j = order[k]
+            if not math.isfinite(score[j]):
+                break
+            w = math.exp(-(score[j] - c0) / scale)
+            self._target[j] = w
+            total += w
+        self._target /= total
+
+    def _blend_weights(self, dt):
+        s = self.settings
+        if not self._target.any():
+            return
+        f = 1.0 - math.exp(-dt / s.blend_smoothing) if s.blend_smoothing > 0.0 else 1.0
+        for j in range(len(self._w)):
+            w = self._w[j] + f * (self._target[j] - self._w[j])
+            if w < _DROP_WEIGHT and self._target[j] == 0.0:
+                w = 0.0
+            if w > 0.0 and not self._active[j]:
+                # a demonstration joins the blend at its aligned point, weight (nearly) zero
+                self._integrators[j].reset(j, min(self.aligner.time[j] / self.durations[j], 1.0))
+                self._rates[j] = self.aligner.tempo[j]
+                self._active[j] = True
+            elif w == 0.0:
+                self._active[j] = False
+            self._w[j] = w
+        self._w /= self._w.sum()
+
+    def _advance_all(self, dt, following):
+        s = self.settings
+        for j in np.flatnonzero(self._active):
+            integ = self._integrators[j]
+            target = 0.0
+            if following:
+                if not s.speed_adaptation:
+                    target = 1.0
+                else:
+                    dd = integ.progress - self.aligner.time[j] / self.durations[j]
+                    gain = 1.0 / speed_factor(dd, s.nu_min, s.k_negative, s.k_positive)
+                    if s.feedforward:
+                        r = self.aligner.tempo[j]
+                        target = max(r + max(r, s.catch_up_floor) * (gain - 1.0), 0.0)
+                    else:
+                        target = gain
+            lin, ang = integ.path_speed()
+            rate = self._rates[j]
+            step = s.rate_slew * dt
+            if s.max_linear_acceleration > 0.0 and lin > 0.0:
+                step = min(step, s.max_linear_acceleration * dt / lin)
+            rate = min(max(target, rate - step), rate + step)
+            rate = min(rate, self._rate_limit(lin, ang))
+            self._rates[j] = rate
+            integ.step(dt, 1.0 / rate if rate > 1.0 / NU_HALTED else math.inf)
+        lead = int(np.argmax(self._w))
+        self._lead = lead
+        self.dmp = self._integrators[lead]
+        self._rate = float(self._rates[lead])
+        self._nu = 1.0 / self._rate if self._rate > 1.0 / NU_HALTED else NU_HALTED
+        self._leader_phase = float(min(self.aligner.time[lead] / self.durations[lead], 1.0))
+
+    def _phase_out(self):
+        return min(max(self.dmp.progress, 0.0), 1.0)
+
+    def _read_out(self):
+        if not getattr(self, "_blend_ready", False):
+            super()._read_out()
+            return
+        if not hasattr(self, "_leader_phase"):
+            self._leader_phase = 0.0
+        pose, vel, sc = self._pose, self._velocity, self._scalars
+        ref = self._reference
+        # quaternions are averaged in the hemisphere of the last command (of the heaviest DMP at a start)
+        if self._status != STARTING and np.isfinite(pose[:, 3:]).all() and pose[:, 3:].any():
+            ref[:] = pose[:, 3:]
+        else:
+            ref[:] = self._integrators[int(np.argmax(self._w))].orientation
+        pose[:] = 0.0
+        vel[:] = 0.0
+        sc[:] = 0.0
+        for j in np.flatnonzero(self._active):
+            w = self._w[j]
+            integ = self._integrators[j]
+            p = integ.pose
+            pose[:, :3] += w * p[:, :3]
+            for a in range(self.n_followers):
+                q = p[a, 3:]
+                sign = -1.0 if float(np.dot(q, ref[a])) < 0.0 else 1.0
+                pose[a, 3:] += (w * sign) * q
+            vel += w * integ.velocity
+            sc += w * integ.scalars
+        norm = np.linalg.norm(pose[:, 3:], axis=1, keepdims=True)
+        pose[:, 3:] /= np.maximum(norm, 1e-12)
+
+
+__all__ = ["BlendFollower", "DemonstrationAligner", "demonstration_leader_paths"]

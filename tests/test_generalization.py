@@ -1,0 +1,237 @@
+"""Statistical generalization: the online demonstration aligner and the blending follower."""
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from coarm import Task
+from coarm.compiled import HAVE_NUMBA
+from coarm.demonstrations import ArmTrajectory, Demonstration, DemonstrationSet
+from coarm.evaluation import score_run
+from coarm.follower import FOLLOWER_STATUS, Follower, FollowerSettings
+from coarm.generalization import BlendFollower, DemonstrationAligner, demonstration_leader_paths
+from coarm.geometry import pose_distance
+from coarm.model import Model, Settings, fit
+from coarm.scenarios import OperatorProfile, peg_transfer, simulate_operator, standard_executions
+
+
+@pytest.fixture(scope="module")
+def pegs():
+    return peg_transfer()
+
+
+@pytest.fixture(scope="module")
+def peg_model(pegs):
+    return fit(pegs)
+
+
+def _random_set(seed, n_demos=3, n=60):
+    """Random-walk demonstrations, leader and follower, 50 Hz."""
+    rng = np.random.default_rng(seed)
+    demos = []
+    for j in range(n_demos):
+        arms = {}
+        for arm in ("leader", "follower"):
+            pos = np.cumsum(rng.normal(0, 2e-3, (n, 3)), axis=0)
+            q = np.cumsum(rng.normal(0, 0.05, (n, 4)), axis=0) + np.array([4.0, 0, 0, 0])
+            q /= np.linalg.norm(q, axis=1, keepdims=True)
+            arms[arm] = ArmTrajectory(np.concatenate([pos, q], axis=1))
+        demos.append(Demonstration(f"d{j}", np.arange(n) * 0.02, arms))
+    return DemonstrationSet(demos, Task())
+
+
+def _offline_open_end_dtw(observations, path, wp, wq, max_step):
+    """Reference: the full DTW matrix (each observation matched once, the path advancing 0..max_step
+    samples between observations, no tempo penalty); per row the best end and its mean cost."""
+    c = pose_distance(observations[:, None, :], path[None, :, :], wp, wq)
+    n, m = c.shape
+    d = np.full((n, m), np.inf)
+    d[0, 0] = c[0, 0]
+    for i in range(1, n):
+        for k in range(m):
+            d[i, k] = c[i, k] + min(d[i - 1, max(0, k - max_step) : k + 1])
+    return d.argmin(axis=1), d.min(axis=1) / (np.arange(n) + 1.0)
+
+
+def test_leader_paths_are_each_demonstration_in_time_order(pegs, peg_model):
+    states, elapsed, offsets = demonstration_leader_paths(peg_model.database)
+    assert offsets[-1] == pegs.n_samples
+    for j, d in enumerate(pegs):
+        assert np.array_equal(states[offsets[j] : offsets[j + 1]], d.state(pegs.task.leaders))
+        assert np.allclose(elapsed[offsets[j] : offsets[j + 1]], d.elapsed)
+
+
+@pytest.mark.parametrize("backend", ["numpy"] + (["numba"] if HAVE_NUMBA else []))
+@pytest.mark.parametrize("seed", [0, 1])
+def test_unbanded_alignment_is_the_offline_open_end_dtw(backend, seed):
+    demos = _random_set(seed)
+    model = fit(demos)
+    db = model.database
+    rng = np.random.default_rng(seed + 10)
+    # the observations: demo 1's leader path, re-timed and noisy
+    path = demos[1].state(("leader",))
+    idx = np.clip(np.cumsum(rng.integers(0, 3, 45)), 0, len(path) - 1)
+    obs = path[idx] + np.r_[rng.normal(0, 1e-3, 3), np.zeros(4)]
+    obs[:, 3:] /= np.linalg.norm(obs[:, 3:], axis=1, keepdims=True)
+    aligner = DemonstrationAligner(db, model.sample_period, horizon=1e3, tempo_penalty=0.0, backend=backend)
+    refs = [_offline_open_end_dtw(obs, d.state(("leader",)), db.position_weight, db.orientation_weight, 4)
+            for d in demos]  # fmt: skip
+    for i, y in enumerate(obs):
+        aligner.update(y, i * 0.02)
+        for j, d in enumerate(demos):
+            best, cost = refs[j][0][i], refs[j][1][i]
+            assert aligner.cost[j] == pytest.approx(cost, rel=1e-9, abs=1e-15)
+            assert aligner.time[j] == pytest.approx(d.elapsed[best])
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed")
+@given(seed=st.integers(0, 2**16), horizon=st.floats(0.02, 0.6), steps=st.integers(1, 4))
+def test_compiled_alignment_matches_numpy(seed, horizon, steps):
+    demos = _random_set(seed % 7)
+    model = _cached_model(seed % 7, demos)
+    rng = np.random.default_rng(seed)
+    a = DemonstrationAligner(model.database, model.sample_period, horizon, backend="numpy")
+    b = DemonstrationAligner(model.database, model.sample_period, horizon, backend="numba")
+    path = demos[int(rng.integers(0, 3))].state(("leader",))
+    idx = np.clip(np.cumsum(rng.integers(0, steps, 50)), 0, len(path) - 1)
+    for i, y in enumerate(path[idx]):
+        y = y.copy()
+        y[:3] += rng.normal(0, 3e-3, 3)
+        if rng.random() < 0.3:
+            y[3:] *= -1.0  # the sign of a quaternion never matters
+        a.update(y, 0.02 * i)
+        b.update(y, 0.02 * i)
+        assert np.allclose(a.cost, b.cost, rtol=1e-12, atol=1e-15)
+        assert np.array_equal(a.time, b.time) and np.array_equal(a.tempo, b.tempo)
+
+
+_MODELS = {}
+
+
+def _cached_model(key, demos):
+    if key not in _MODELS:
+        _MODELS[key] = fit(demos)
+    return _MODELS[key]
+
+
+def test_aligner_times_a_replay_and_prefers_its_demonstration(pegs, peg_model):
+    ex = simulate_operator(pegs, 2, OperatorProfile(speed=1.3), rate=1.0 / peg_model.sample_period)
+    aligner = DemonstrationAligner(peg_model.database, peg_model.sample_period)
+    err, tempo = [], []
+    for i in range(ex.n_ticks):
+        aligner.update(ex.states[i], ex.t[i])
+        err.append(aligner.time[2] - ex.phase[i] * pegs[2].duration)
+        tempo.append(aligner.tempo[2])
+    err = np.abs(err)
+    moving = ex.t > 1.0
+    assert np.median(err[moving]) < 0.05  # demo seconds
+    assert int(np.argmin(aligner.cost)) == 2
+    assert np.median(np.array(tempo)[moving]) == pytest.approx(1.3, abs=0.15)
+
+
+def _dwell_set(rate=50.0):
+    """One demonstration: the leader moves 5 cm in 1 s, dwells 2 s, moves back in 1 s."""
+    t = np.arange(0.0, 4.0 + 1e-9, 1.0 / rate)
+    x = np.interp(t, [0.0, 1.0, 3.0, 4.0], [0.0, 0.05, 0.05, 0.0])
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1))
+    lead = np.c_[x, np.zeros((len(t), 2)), q]
+    follow = np.c_[np.zeros(len(t)), 0.01 * t, np.zeros(len(t)), q]
+    demo = Demonstration("dwell", t, {"leader": ArmTrajectory(lead), "follower": ArmTrajectory(follow)})
+    return DemonstrationSet([demo], Task()), rate
+
+
+@pytest.mark.parametrize("speed", [0.5, 1.0, 1.5])
+def test_in_a_dwell_the_match_moves_on_at_the_operators_tempo_and_waits_at_its_end(speed):
+    demos, rate = _dwell_set()
+    model = fit(demos)
+    aligner = DemonstrationAligner(model.database, model.sample_period)
+    lead = demos[0].state(("leader",))
+    # the operator replays at `speed`, then holds still at the end of the dwell for 2 s
+    dwell_end = 3.0 / speed
+    k = np.arange(0.0, dwell_end + 2.0, 1.0 / rate)
+    demo_time = np.minimum(k * speed, 3.0)
+    obs = np.c_[
+        np.interp(demo_time, demos[0].elapsed, lead[:, 0]), np.zeros((len(k), 2)), np.tile(lead[0, 3:], (len(k), 1))
+    ]
+    times = []
+    for i, y in enumerate(obs):
+        aligner.update(y, k[i])
+        times.append(aligner.time[0])
+    times = np.array(times)
+    in_dwell = (demo_time > 1.0 + 0.3) & (demo_time < 3.0)
+    # the pose cannot time the dwell: the match moves on at the tempo measured before it
+    assert np.abs(times[in_dwell] - demo_time[in_dwell]).max() < 0.1 + 0.05 * speed * (dwell_end - 1.0 / speed)
+    # ... and waits at its end for the leader to move on: never beyond it
+    assert times.max() <= 3.0 + 1.0 / rate
+    assert times[-1] >= 3.0 - 2.0 / rate
+
+
+def test_settings_default_keeps_the_single_demonstration_follower(peg_model):
+    assert FollowerSettings().generalization == "none"
+    f = peg_model.follower()
+    assert type(f) is Follower
+    assert isinstance(peg_model.follower(generalization="blend"), BlendFollower)
+
+
+def test_blend_setting_survives_a_model_file(tmp_path, pegs):
+    m = fit(pegs, Settings().replace(generalization="blend", blend_demos=2))
+    path = tmp_path / "m.npz"
+    m.save(path)
+    back = Model.load(path)
+    assert back.settings.follower.generalization == "blend" and back.settings.follower.blend_demos == 2
+    assert isinstance(back.follower(), BlendFollower)
+
+
+def test_blend_follows_a_demonstrated_operator_as_well_as_replay(pegs, peg_model):
+    # the operator replays demonstrations exactly: the blend must not average them away. (Not under
+    # sensor noise: there the tempo measured before a long demonstrated dwell is off by some per cent,
+    # and the blend's timing through the dwell with it; the single-demonstration follower does better.)
+    ex = standard_executions(pegs, rate=125.0)
+    for name in ("steady", "slow-pauses", "fast", "intent-change"):
+        one = score_run(pegs, ex[name], peg_model.follower().run(ex[name].t, ex[name].states))
+        blend = score_run(pegs, ex[name], peg_model.follower(generalization="blend").run(ex[name].t, ex[name].states))
+        assert blend["position_error_mm"]["median"] < 1.0, (name, blend["position_error_mm"])
+        assert blend["position_error_mm"]["p95"] < max(1.5, 1.5 * one["position_error_mm"]["p95"]), name
+        assert blend["step_max_mm"] < 1.0, (name, blend["step_max_mm"])
+        assert blend["pause_speed_mm_s"]["n"] == 0 or blend["pause_speed_mm_s"]["median"] < 1.0, name
+
+
+def test_blend_weights_are_a_smooth_distribution(pegs, peg_model):
+    ex = standard_executions(pegs, rate=125.0)["steady"]
+    f = peg_model.follower(generalization="blend", blend_demos=3)
+    weights = np.empty((ex.n_ticks, len(pegs)))
+    f.reset()
+    for i in range(ex.n_ticks):
+        f.step_into(ex.t[i], ex.states[i])
+        weights[i] = f.weights
+    assert np.allclose(weights.sum(axis=1), 1.0)
+    assert (weights >= 0).all() and ((weights > 0).sum(axis=1) <= len(pegs)).all()
+    # low-passed: per tick (8 ms) a weight moves at most dt / blend_smoothing
+    assert np.abs(np.diff(weights, axis=0)).max() <= 0.008 / 0.3 + 1e-9
+    # the replayed demonstration dominates once the operator has moved
+    # the replayed demonstration dominates once the operator has left the shared rest pose
+    assert np.mean(weights[ex.t > 4.0, ex.demo[0]] > 0.9) > 0.95
+
+
+def test_blend_holds_still_when_the_leader_leaves_the_demonstrations(pegs, peg_model):
+    ex = standard_executions(pegs, rate=125.0)["steady"]
+    states = ex.states.copy()
+    away = ex.t >= 5.0
+    states[away, :3] += np.array([0.2, 0.0, 0.0])  # 20 cm from everything demonstrated
+    run = peg_model.follower(generalization="blend").run(ex.t, states)
+    late = ex.t >= 5.5
+    assert (run.status[late] == FOLLOWER_STATUS.index("holding-unknown")).all()
+    settled = ex.t >= 6.5  # the rates slew to zero, then nothing moves
+    assert np.ptp(run.states[settled], axis=0).max() < 1e-12
+
+
+def test_blend_of_one_demonstration_set(pegs):
+    one = DemonstrationSet([pegs[0]], pegs.task)
+    m = fit(one)
+    ex = simulate_operator(one, 0, rate=250.0)
+    run = m.follower(generalization="blend").run(ex.t, ex.states)
+    assert (run.demo == 0).all()
+    settled = ex.t > 0.5
+    err = np.linalg.norm(run.states[settled, :3] - ex.follower_state()[settled, :3], axis=1)
+    assert np.median(err) < 1e-3
