@@ -486,8 +486,26 @@ def recognition_baselines(model, demos, executions, include_hmm=True, max_window
 REAL_DATA_SETTINGS = {"orientation_weight": 0.01}
 
 #: Follower variants of :func:`evaluate_held_out`: name -> settings changes on top of the base
-#: settings (fit-time changes, e.g. ``orientation_weight``, fit another model).
-REAL_VARIANTS = {"coarm": {}, "coarm-default-settings": {"orientation_weight": 0.03}}
+#: settings (fit-time changes, e.g. ``orientation_weight``, fit another model): coarm as it is
+#: (one recognized demonstration replayed), with the statistical generalization of
+#: :mod:`coarm.generalization`, and with the default settings (orientation weighted 0.03 m/rad).
+REAL_VARIANTS = {
+    "coarm": {},
+    "coarm-blend": {"generalization": "blend"},
+    "coarm-default-settings": {"orientation_weight": 0.03},
+}
+
+#: Peeling variants: those of :data:`REAL_VARIANTS` and a position-only reading. The two sequences
+#: were recorded in different sessions: the active arm's tool frame differs between them by about
+#: 174 degrees (about the tool's y axis, consistently: median over the samples within 1 cm of the
+#: other sequence's path, spread 9 degrees), and the workspace by about 9 cm (the passive arm's mean
+#: positions differ by 87 mm). Orientation is then not comparable across the sessions (weight 0),
+#: and a leader within 10 cm of the other session's path is taken as known.
+PEELING_VARIANTS = {
+    **REAL_VARIANTS,
+    "coarm-position-only": {"orientation_weight": 0.0, "unknown_distance": 0.1},
+    "coarm-blend-position-only": {"orientation_weight": 0.0, "unknown_distance": 0.1, "generalization": "blend"},
+}
 
 #: Names of the two baselines in the results.
 BASELINES = ("baseline-mean-pose", "baseline-nearest-sample")
@@ -961,7 +979,9 @@ def evaluate_peeling(path, settings=None, variants=None, rate=None, max_seconds=
     ----------
     path : str or os.PathLike
         ``proc-data-noObj.mat``.
-    settings, variants, rate, max_seconds, progress, return_runs
+    variants : dict of str to dict, optional
+        Default :data:`PEELING_VARIANTS`.
+    settings, rate, max_seconds, progress, return_runs
         As for :func:`evaluate_jigsaws`.
 
     Returns
@@ -977,7 +997,7 @@ def evaluate_peeling(path, settings=None, variants=None, rate=None, max_seconds=
     from .model import Settings
 
     base = Settings().replace(**REAL_DATA_SETTINGS) if settings is None else settings
-    variants = REAL_VARIANTS if variants is None else variants
+    variants = PEELING_VARIANTS if variants is None else variants
     demos = read_demonstrations(path, format="peeling")
     if len(demos) < 2:
         from .errors import InputError
