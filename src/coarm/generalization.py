@@ -268,7 +268,6 @@ class DemonstrationAligner:
         self._lo = np.zeros(n, np.int64)
         self._hi = np.zeros(n, np.int64)
         self._best = np.zeros(n, np.int64)
-        self._prev_best = np.zeros(n, np.int64)
         self._pref = np.zeros(n, np.int64)
         self._travel = np.zeros(n)
         self.cost = np.full(n, np.inf)
@@ -321,18 +320,11 @@ class DemonstrationAligner:
         self._travel -= self.time
         args = (state, self.states, self.offsets, *self._geometry, self._cost, self._lo, self._hi, self._best,
                 self.updates, self.band, self.max_step, self.penalty, self._pref, self.cost, self.local)  # fmt: skip
-        self._prev_best[:] = self._best
         if self.backend == "numba":
             _ALIGN_KERNEL(*args)
         else:
             _align_numpy(*args)
         np.take(self.elapsed, self.offsets[:-1] + self._best, out=self.time)
-        if self.updates > 0:
-            # a best end that moved further than a path can is a re-localization, not motion: the
-            # tempo keeps its value (the window's history is shifted to the new match)
-            filled = min(self.updates, self._h + 1)
-            for j in np.flatnonzero(np.abs(self._best - self._prev_best) > self.max_step):
-                self._ring[:filled, j] = self.time[j] - self.tempo[j] * (t - self._ring_t[:filled])
         if self.updates == 0 or self.memory <= 0.0:
             self.recent[:] = self.local
         else:
