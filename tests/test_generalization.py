@@ -167,6 +167,36 @@ def test_in_a_dwell_the_match_moves_on_at_the_operators_tempo_and_waits_at_its_e
     assert times[-1] >= 3.0 - 2.0 / rate
 
 
+def test_a_skip_ahead_is_caught_up_without_running_ahead():
+    # the leader moves along a line at 2 cm/s for 6 s; the operator skips from 2 s to 4 s of it
+    rate = 50.0
+    t = np.arange(0.0, 6.0 + 1e-9, 1.0 / rate)
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1))
+    lead = np.c_[0.02 * t, np.zeros((len(t), 2)), q]
+    arms = {"leader": ArmTrajectory(lead), "follower": ArmTrajectory(lead.copy())}
+    demos = DemonstrationSet([Demonstration("line", t, arms)], Task())
+    model = fit(demos)
+    aligner = DemonstrationAligner(model.database, model.sample_period, max_rate=4.0)
+    k = np.arange(0.0, 3.5, 1.0 / rate)
+    demo_time = np.where(k < 2.0, k, k + 2.0)
+    obs = np.c_[0.02 * demo_time, np.zeros((len(k), 2)), q[: len(k)]]
+    times, tempo = [], []
+    for i, y in enumerate(obs):
+        aligner.update(y, k[i])
+        times.append(aligner.time[0])
+        tempo.append(aligner.tempo[0])
+    times, tempo = np.array(times), np.array(tempo)
+    before = (k > 0.5) & (k < 2.0)
+    assert np.abs(times[before] - demo_time[before]).max() < 0.05
+    # 2 s skipped are caught up within 2 / 3 s (a path advances at most 4 samples per observation,
+    # the best end may change paths), and the match never runs ahead of the operator
+    assert (times <= demo_time + 1.0 / rate + 1e-9).all()
+    caught = k >= 2.0 + 2.0 / 3.0 + 0.05
+    assert np.abs(times[caught] - demo_time[caught]).max() < 0.05
+    # the catch-up reads as speed while it lasts (at most the fastest tempo believed), then not
+    assert tempo.max() <= 4.0 and np.abs(tempo[k >= 3.4] - 1.0).max() < 0.1
+
+
 def test_settings_default_keeps_the_single_demonstration_follower(peg_model):
     assert FollowerSettings().generalization == "none"
     f = peg_model.follower()
