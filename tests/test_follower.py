@@ -652,3 +652,22 @@ def test_nearest_progress_kernel_matches_the_numpy_search(peg):
         assert nearest_progress(dm, j, pose, elapsed, window, "numpy") == nearest_progress(
             dm, j, pose, elapsed, window, "numba"
         )
+
+
+def test_a_switch_converges_onto_the_new_path_continuously(endoscope):
+    """After an intent change the command reaches the new demonstration's follower path within ~1 s,
+    with position and velocity continuous; keeping the DMP state (crossfade) stays centimetres off."""
+    from coarm.evaluation import score_run
+    from coarm.scenarios import standard_executions
+
+    demos, model = endoscope
+    e = standard_executions(demos)["intent-change"]
+    converge = model.follower().run(e.t, e.states)
+    crossfade = model.follower(switching="crossfade").run(e.t, e.states)
+    a, b = score_run(demos, e, converge), score_run(demos, e, crossfade)
+    assert a["switch"]["position_error_mm_at_end"] < 1.0 < b["switch"]["position_error_mm_at_end"]
+    assert a["position_error_mm"]["p95"] < b["position_error_mm"]["p95"]
+    check_output(converge, e.t)
+    # velocity continuous: no tick changes the commanded velocity by more than a bounded acceleration allows
+    accel = np.linalg.norm(np.diff(converge.velocity[:, 0, :3], axis=0), axis=1) / np.diff(e.t)
+    assert accel.max() < 5.0  # m/s^2: the rate slew and the convergence spring keep it far below this

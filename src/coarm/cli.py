@@ -285,17 +285,18 @@ def _evaluate_run(args):
     print(evaluation.suite_table(report["suite"]))
     print("\n## Recognition: coarm and the baselines\n")
     print(evaluation.baselines_table(report["baselines"]))
-    for option, name in ((args.jigsaws, "evaluate_jigsaws"), (args.peeling, "evaluate_peeling")):
+    for option, name, title in (
+        (args.jigsaws, "jigsaws", "JIGSAWS leave-one-user-out (right tool leads, left follows)"),
+        (args.peeling, "peeling", "Peeling, fit on one sequence and run the other"),
+    ):
         if option:
-            function = getattr(evaluation, name, None)
-            if function is None:
-                raise CoarmError(f"this coarm has no {name}")
-            result = function(option, progress=lambda text: _say("evaluate", text))
-            report[name.split("_", 1)[1]] = result
-            table = getattr(evaluation, name.split("_", 1)[1] + "_table", None)
-            if table is not None:
-                print(f"\n## {name.split('_', 1)[1]}\n")
-                print(table(result))
+            evaluate = getattr(evaluation, f"evaluate_{name}")
+            result = evaluate(option, progress=lambda text: _say("evaluate", text))
+            report[name] = result
+            print(f"\n## {title}\n")
+            print("```")
+            print(evaluation.format_held_out(result["summary"]))
+            print("```")
     if args.plots:
         import os
 

@@ -1384,6 +1384,28 @@ class DMPIntegrator:
         """ndarray, shape (S,): commanded rates of the scalar channels, units per second (read-only buffer)."""
         return self._scalar_rates
 
+    def read_path_velocity(self, out, scalar_out=None):
+        """Velocities if replayed at rate 1 (``nu = 1``): ``z / tau_j`` and ``eta / tau_j`` per arm.
+
+        Parameters
+        ----------
+        out : ndarray, shape (A, 6)
+            Receives linear (m/s) and angular (rad/s) velocities.
+        scalar_out : ndarray, shape (S,), optional
+            Receives the scalar channels' rates (units per second).
+
+        Returns
+        -------
+        out
+        """
+        st, d, a = self._state, self._d, self._a
+        tau = self._meta[self._demo, 0]
+        np.divide(st[d : d + 3 * a].reshape(a, 3), tau, out=out[:, :3])
+        np.divide(st[2 * d + 4 * a : 2 * d + 7 * a].reshape(a, 3), tau, out=out[:, 3:])
+        if scalar_out is not None:
+            np.divide(st[d + 3 * a : 2 * d], tau, out=scalar_out)
+        return out
+
     def path_speed(self):
         """Fastest linear and angular speed over the arms if replayed at rate 1 (``nu = 1``).
 

@@ -56,7 +56,15 @@ import numpy as np
 from ._settings import SettingsBase, setting
 from .compiled import jit
 from .dmp import DMPIntegrator
-from .geometry import POSE_SIZE, quaternion_angle, slerp
+from .geometry import (
+    POSE_SIZE,
+    quaternion_angle,
+    quaternion_conjugate,
+    quaternion_exp,
+    quaternion_log,
+    quaternion_product,
+    slerp,
+)
 from .recognition import TRACKING, UNKNOWN, WAITING, Recognizer
 
 #: ``nu`` reported for a halted follower (the time constant is then infinite).
@@ -98,6 +106,16 @@ class FollowerSettings(SettingsBase):
     projection_window: float = setting(
         3.0, "on a switch, look this far around the leader's time for the nearest follower pose", unit="s", low=0.0
     )
+    switching: str = setting(
+        "converge",
+        "on a switch: restart the new demonstration's DMP and let the command converge onto it, or keep the DMP "
+        "state and cross-fade the drive (DESIGN §4.4)",
+        choices=("converge", "crossfade"),
+    )
+    convergence_time: float = setting(
+        0.25, "time constant of the convergence onto a new demonstration's path after a switch", unit="s", low=0.0,
+        low_open=True,
+    )  # fmt: skip
     # -- statistical generalization between demonstrations (coarm.generalization.BlendFollower) --
     generalization: str = setting(
         "none", "follower motion: the recognized demonstration's DMP, or a blend of the best-aligned ones' DMPs",
@@ -305,6 +323,13 @@ class Follower:
         ]
         if self.dmp.backend == "numba":  # compile the switch's search now, not at the first switch
             nearest_progress(dm, 0, self.dmp.pose, 0.0, s.projection_window, "numba")
+        a, sc = self.n_followers, self.n_scalars
+        self._offset = {
+            "position": np.zeros((a, 3)), "velocity": np.zeros((a, 3)), "rotation": np.zeros((a, 3)),
+            "spin": np.zeros((a, 3)), "scalars": np.zeros(sc), "scalar_rates": np.zeros(sc),
+        }  # fmt: skip
+        self._command = np.zeros((a, POSE_SIZE))
+        self._converging = False
         self._target_a = np.zeros((self.n_followers, 3))
         self._target_b = np.zeros((self.n_followers, 3))
         self.reset()
@@ -325,6 +350,10 @@ class Follower:
         self._last_step = [0.0, 0.0, 0.0]
         self.backward_ticks = 0
         self.guarded_ticks = 0
+        if hasattr(self, "_offset"):
+            for value in self._offset.values():
+                value[:] = 0.0
+        self._converging = False
         self._read_out()
 
     @property
@@ -481,9 +510,66 @@ class Follower:
         progress = nearest_progress(
             self.model.dmps, j, self._pose, rec.time, self.settings.projection_window, self.dmp.backend
         )
-        self.dmp.switch(j, progress)
+        if self.settings.switching == "converge" and self._started and self.settings.synthesis == "dmp":
+            self._converge_onto(j, progress)
+        else:
+            self.dmp.switch(j, progress)
         self._last_step[2] = 0.0  # another path: no growth to extrapolate from
         self._leader_phase = rec.phase
+
+    def _converge_onto(self, j, progress):
+        """Restart demonstration ``j``'s DMP at ``progress``; the command converges onto it from where it is.
+
+        With the DMP state kept across a switch (``switching="crossfade"``), the
+        spring that pulls it onto the new demonstration's path is the DMP's own,
+        ``sqrt(alpha_z beta_z) / tau_j``: for a 50 s demonstration a time constant
+        of 4 s, during which the carried velocity takes the follower far off both
+        paths (measured on JIGSAWS: 22 mm off at the switch, 61 mm a few seconds
+        later). Here the DMP runs on the new path from the start, and the
+        difference between the command and it, position and velocity, decays as
+        a critically damped spring of time constant ``convergence_time``: the
+        command is continuous in position and velocity, its acceleration bounded,
+        and it is on the new path within about five time constants.
+        """
+        off = self._offset
+        dmp = self.dmp
+        a = self.n_followers
+        old_pose = self._pose.copy()
+        old_velocity = self._velocity.copy()
+        old_scalars = self._scalars.copy()
+        old_scalar_rates = dmp.scalar_rates.copy()
+        dmp.reset(j, progress)
+        new_pose = dmp.pose
+        scalar_path = np.empty(self.n_scalars)
+        path = dmp.read_path_velocity(np.empty((a, 6)), scalar_path)
+        rate = self._rate
+        off["position"][:] = old_pose[:, :3] - new_pose[:, :3]
+        q_rel = quaternion_product(old_pose[:, 3:], quaternion_conjugate(new_pose[:, 3:]))
+        q_rel *= np.where(q_rel[:, :1] < 0.0, -1.0, 1.0)
+        off["rotation"][:] = 2.0 * quaternion_log(q_rel)  # rotation vector: command = exp(r / 2) * DMP
+        off["velocity"][:] = old_velocity[:, :3] - rate * path[:, :3]
+        off["spin"][:] = old_velocity[:, 3:] - rate * path[:, 3:]
+        off["scalars"][:] = old_scalars - dmp.scalars
+        off["scalar_rates"][:] = old_scalar_rates - rate * scalar_path
+        self._converging = True
+
+    def _decay_offset(self, dt):
+        """Advance the command's offset from the DMP by ``dt`` (exact critically damped decay)."""
+        w = 1.0 / self.settings.convergence_time
+        c = math.exp(-w * dt)
+        size = 0.0
+        for e_key, v_key in (("position", "velocity"), ("rotation", "spin"), ("scalars", "scalar_rates")):
+            e, v = self._offset[e_key], self._offset[v_key]
+            drive = v + w * e  # e(t) = (e0 + (v0 + w e0) t) exp(-w t)
+            e += drive * dt
+            e *= c
+            v -= (w * dt) * drive
+            v *= c
+            size = max(size, float(np.abs(e).max(initial=0.0)), float(np.abs(v).max(initial=0.0)) / w)
+        if size < 1e-9:
+            for value in self._offset.values():
+                value[:] = 0.0
+            self._converging = False
 
     def _phase_out(self):
         if self.settings.synthesis != "dmp":
@@ -492,12 +578,23 @@ class Follower:
 
     def _read_out(self, dt=0.0):
         if self.settings.synthesis == "dmp":
+            target = self.dmp.pose
+            if self._converging:
+                if dt > 0.0:
+                    self._decay_offset(dt)
+                target = self._command
+                target[:, :3] = self.dmp.position + self._offset["position"]
+                target[:, 3:] = quaternion_product(quaternion_exp(0.5 * self._offset["rotation"]), self.dmp.orientation)
             if dt > 0.0:
-                self._guard(dt)
+                self._guard(dt, target)
             else:
-                self.dmp.read_pose(self._pose)
+                self._pose[:] = target
             self.dmp.read_velocity(self._velocity)
             self._scalars[:] = self.dmp.scalars
+            if self._converging:
+                self._velocity[:, :3] += self._offset["velocity"]
+                self._velocity[:, 3:] += self._offset["spin"]
+                self._scalars += self._offset["scalars"]
             return
         # the ablation: the demonstrated pose at the leader's phase, no dynamics in between
         j = self.dmp.demo if self._status == STARTING else self.recognizer.result.demo
@@ -507,8 +604,8 @@ class Follower:
         self._scalars[:] = lin[0, 3 * self.n_followers :]
         self._velocity[:] = 0.0
 
-    def _guard(self, dt):
-        """Copy the DMP pose to the command, never moving faster than the velocity limits allow.
+    def _guard(self, dt, new):
+        """Copy ``new`` (n_followers, 7) to the command, never moving faster than the velocity limits allow.
 
         The rate cap keeps a sound model within the limits on its own; this is the
         last line for anything else (a damaged model, a numerical fault): the
@@ -517,7 +614,6 @@ class Follower:
         pose. Ticks where it acted are counted in :attr:`guarded_ticks`.
         """
         v_max, w_max = self._limits
-        new = self.dmp.pose
         out = self._pose
         for a in range(self.n_followers):
             p, q = new[a], out[a]

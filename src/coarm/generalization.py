@@ -386,6 +386,7 @@ class BlendFollower(Follower):
         self._order = np.zeros(n, np.int64)
         self._score = np.zeros(n)
         self._reference = np.zeros((self.n_followers, 4))
+        self._blended = np.zeros((self.n_followers, 7))
         self._blend_ready = True
         self.reset()
 
@@ -442,7 +443,7 @@ class BlendFollower(Follower):
             if status == FOLLOWING:
                 self._blend_weights(dt)
             self._advance_all(dt, status == FOLLOWING)
-        self._read_out()
+        self._read_out(dt)
 
     def _set_targets(self):
         """Target weights from the alignment costs of the ``blend_demos`` best-aligned demonstrations.
@@ -530,17 +531,17 @@ class BlendFollower(Follower):
     def _phase_out(self):
         return min(max(self.dmp.progress, 0.0), 1.0)
 
-    def _read_out(self):
+    def _read_out(self, dt=0.0):
         if not getattr(self, "_blend_ready", False):
             super()._read_out()
             return
         if not hasattr(self, "_leader_phase"):
             self._leader_phase = 0.0
-        pose, vel, sc = self._pose, self._velocity, self._scalars
+        pose, vel, sc = self._blended, self._velocity, self._scalars
         ref = self._reference
         # quaternions are averaged in the hemisphere of the last command (of the heaviest DMP at a start)
-        if self._status != STARTING and np.isfinite(pose[:, 3:]).all() and pose[:, 3:].any():
-            ref[:] = pose[:, 3:]
+        if self._status != STARTING and np.isfinite(self._pose[:, 3:]).all() and self._pose[:, 3:].any():
+            ref[:] = self._pose[:, 3:]
         else:
             ref[:] = self._integrators[int(np.argmax(self._w))].orientation
         pose[:] = 0.0
@@ -559,6 +560,11 @@ class BlendFollower(Follower):
             sc += w * integ.scalars
         norm = np.linalg.norm(pose[:, 3:], axis=1, keepdims=True)
         pose[:, 3:] /= np.maximum(norm, 1e-12)
+        # the blend moves as its weights change too: the same last-line velocity guard as every follower
+        if dt > 0.0:
+            self._guard(dt, pose)
+        else:
+            self._pose[:] = pose
 
 
 __all__ = ["BlendFollower", "DemonstrationAligner", "demonstration_leader_paths"]
