@@ -127,6 +127,10 @@ def run_demo(directory, seed=0, progress=None):
 
     say = progress or (lambda text: None)
     start = time.perf_counter()
+    from .compiled import resolve_backend
+
+    if resolve_backend("auto") != "numba":
+        say("numba is not installed: the NumPy kernels are several times slower (pip install 'coarm[fast]')")
     os.makedirs(directory, exist_ok=True)
     out = os.fspath(directory)
 

@@ -365,6 +365,23 @@ class HierarchicalSearch:
         return score
 
     # -- NumPy references ----------------------------------------------------------------------
+    def _edges_among(self, nodes):
+        """Transitions among ``nodes`` (ascending ids of one level): local ``(row, col, score)``, by row then col.
+
+        The same as slicing the transition CSR matrix to ``nodes`` x ``nodes`` (see
+        :meth:`_zeta`), from the flat CSR arrays: a few NumPy calls, no scipy.
+        """
+        ptr, idx = self._out_ptr, self._out_idx
+        start, stop = ptr[nodes], ptr[nodes + 1]
+        lengths = stop - start
+        flat = np.repeat(start - np.cumsum(lengths) + lengths, lengths) + np.arange(int(lengths.sum()))
+        rows = np.repeat(np.arange(len(nodes), dtype=np.int64), lengths)
+        cols = np.searchsorted(nodes, idx[flat])
+        inside = (cols < len(nodes)) & (nodes[np.minimum(cols, len(nodes) - 1)] == idx[flat])
+        rows, cols, flat = rows[inside], cols[inside], flat[inside]
+        order = np.lexsort((cols, rows))
+        return rows[order], cols[order].astype(np.int64), self._out_z[flat[order]]
+
     def _zeta(self):
         """The transition scores as a scipy CSR matrix (for the NumPy references only)."""
         if self._zeta_matrix is None:
@@ -389,8 +406,7 @@ class HierarchicalSearch:
         kept_levels = [np.zeros(0, np.int64)] * (self.first_level - 1)
         for level in range(self.first_level, db.n_levels + 1):
             emit = self._emissions(window, nodes)
-            sub = self._zeta()[nodes][:, nodes].tocoo()
-            edges = (sub.row.astype(np.int64), sub.col.astype(np.int64), sub.data)
+            edges = self._edges_among(nodes)
             if bruteforce:
                 marg, last, best, seq = _bruteforce_level(emit, edges, self._z0)
             else:
