@@ -114,7 +114,7 @@ def run_demo(directory, seed=0, progress=None):
         The content of ``metrics.json``.
     """
     from . import plots
-    from .evaluation import evaluate_suite
+    from .evaluation import VARIANTS, evaluate_suite
     from .io import (
         atomic_open,
         follower_output_columns,
@@ -129,8 +129,10 @@ def run_demo(directory, seed=0, progress=None):
     start = time.perf_counter()
     from .compiled import resolve_backend
 
-    if resolve_backend("auto") != "numba":
-        say("numba is not installed: the NumPy kernels are several times slower (pip install 'coarm[fast]')")
+    fast = resolve_backend("auto") == "numba"
+    if not fast:
+        say("numba is not installed: the NumPy kernels are several times slower (pip install 'coarm[fast]'); "
+            "the ablations run on one execution only")  # fmt: skip
     os.makedirs(directory, exist_ok=True)
     out = os.fspath(directory)
 
@@ -143,7 +145,15 @@ def run_demo(directory, seed=0, progress=None):
     say(f"fitted: {db.n_levels} levels, {len(db.level_nodes(-1))} last-level nodes -> {out}/model.npz")
 
     executions = standard_executions(demos, seed=seed)
-    results, runs = evaluate_suite(model, demos, executions, progress=say)
+    results, runs = evaluate_suite(model, demos, executions, variants={"coarm": {}}, progress=say)
+    # the ablations on every execution with the compiled kernels; without them (several times slower)
+    # on the one execution the speed-adaptation figure shows
+    ablated = executions if fast else {"slow-pauses": executions["slow-pauses"]}
+    for variant, changes in VARIANTS.items():
+        if variant != "coarm":
+            more, more_runs = evaluate_suite(model, demos, ablated, variants={variant: changes}, progress=say)
+            results.update(more)
+            runs.update(more_runs)
 
     steady = executions["steady"]
     write_leader_stream_csv(os.path.join(out, "steady.leader.csv"), steady.t, steady.states, steady.leaders)

@@ -491,6 +491,8 @@ def suite_table(results):
     executions = next(iter(results.values())).keys()
     for name in executions:
         for variant, per in results.items():
+            if name not in per:
+                continue
             m = per[name]
             pe, pos = m["leader_phase_error"], m["position_error_mm"]
             lines.append(
