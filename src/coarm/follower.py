@@ -402,14 +402,8 @@ class Follower:
         if self.recognizer.observations.last_time == t:
             self._t_valid = t
         dmp = self.dmp
-        if rec.status == WAITING:
-            status = STARTING if not self._started else HOLDING_MISSING
-        elif t - self._t_valid > s.missing_timeout:
-            status = HOLDING_MISSING
-        elif rec.status == UNKNOWN:
-            status = HOLDING_UNKNOWN
-        else:
-            status = FOLLOWING
+        status = self._safety_status(rec, t)
+        if status == FOLLOWING:
             if rec.updated:
                 if rec.demo != dmp.demo or not self._started:
                     self._switch(rec)
@@ -424,6 +418,16 @@ class Follower:
         target = self._target_rate(rec) if status == FOLLOWING else 0.0
         self._advance(dt, target, rec)
         self._read_out(dt)
+
+    def _safety_status(self, rec, t):
+        """Whether the recognizer's answer may drive the follower: :data:`FOLLOWING`, or why it holds."""
+        if rec.status == WAITING:
+            return STARTING if not self._started else HOLDING_MISSING
+        if t - self._t_valid > self.settings.missing_timeout:
+            return HOLDING_MISSING
+        if rec.status == UNKNOWN:
+            return HOLDING_UNKNOWN
+        return FOLLOWING
 
     def _target_rate(self, rec):
         """The rate (``1/nu``) the speed law asks for this tick."""
@@ -767,38 +771,27 @@ def _nearest_sample(value, elapsed_all, a, b, poses, n_arms, d, elapsed):
 
 
 def _nearest_sample_loops(value, elapsed_all, a, b, poses, n_arms, d, elapsed):
-    """:func:`_nearest_sample` as loops (compiled with numba): two passes, no allocation."""
+    """:func:`_nearest_sample` as loops (compiled with numba): the best cost, then the tie nearest in time."""
     best = np.inf
-    for i in range(a, b):
-        c = 0.0
-        for k in range(n_arms):
-            dx = value[i, 3 * k] - poses[k, 0]
-            dy = value[i, 3 * k + 1] - poses[k, 1]
-            dz = value[i, 3 * k + 2] - poses[k, 2]
-            o = d + 4 * k
-            dot = abs(
-                value[i, o] * poses[k, 3] + value[i, o + 1] * poses[k, 4] + value[i, o + 2] * poses[k, 5]
-                + value[i, o + 3] * poses[k, 6]
-            )  # fmt: skip
-            c += math.sqrt(dx * dx + dy * dy + dz * dz) + 0.03 * 2.0 * math.acos(min(dot, 1.0))
-        if c < best:
-            best = c
     chosen, gap = a, np.inf
-    for i in range(a, b):
-        c = 0.0
-        for k in range(n_arms):
-            dx = value[i, 3 * k] - poses[k, 0]
-            dy = value[i, 3 * k + 1] - poses[k, 1]
-            dz = value[i, 3 * k + 2] - poses[k, 2]
-            o = d + 4 * k
-            dot = abs(
-                value[i, o] * poses[k, 3] + value[i, o + 1] * poses[k, 4] + value[i, o + 2] * poses[k, 5]
-                + value[i, o + 3] * poses[k, 6]
-            )  # fmt: skip
-            c += math.sqrt(dx * dx + dy * dy + dz * dz) + 0.03 * 2.0 * math.acos(min(dot, 1.0))
-        if c <= best + 1e-4 and abs(elapsed_all[i] - elapsed) < gap:
-            gap = abs(elapsed_all[i] - elapsed)
-            chosen = i
+    for sweep in range(2):  # 0: the best cost; 1: among costs within the tie of it, the nearest in time
+        for i in range(a, b):
+            c = 0.0
+            for k in range(n_arms):
+                dx = value[i, 3 * k] - poses[k, 0]
+                dy = value[i, 3 * k + 1] - poses[k, 1]
+                dz = value[i, 3 * k + 2] - poses[k, 2]
+                o = d + 4 * k
+                dot = abs(
+                    value[i, o] * poses[k, 3] + value[i, o + 1] * poses[k, 4] + value[i, o + 2] * poses[k, 5]
+                    + value[i, o + 3] * poses[k, 6]
+                )  # fmt: skip
+                c += math.sqrt(dx * dx + dy * dy + dz * dz) + 0.03 * 2.0 * math.acos(min(dot, 1.0))
+            if sweep == 0:
+                best = min(best, c)
+            elif c <= best + 1e-4 and abs(elapsed_all[i] - elapsed) < gap:
+                gap = abs(elapsed_all[i] - elapsed)
+                chosen = i
     return chosen
 
 

@@ -44,15 +44,12 @@ from .compiled import jit, resolve_backend
 from .dmp import DMPIntegrator
 from .follower import (
     FOLLOWING,
-    HOLDING_MISSING,
-    HOLDING_UNKNOWN,
     NU_HALTED,
     STARTING,
     Follower,
     speed_factor,
 )
 from .geometry import POSE_SIZE
-from .recognition import UNKNOWN, WAITING
 
 #: Blend weights below this (with no target weight) drop their demonstration from the blend.
 _DROP_WEIGHT = 1e-4
@@ -421,7 +418,6 @@ class BlendFollower(Follower):
             return
         dt = t - self._t if self._t > -math.inf else 0.0
         self._t = t
-        s = self.settings
         rec = self.recognizer.observe(t, leader_state)
         obs = self.recognizer.observations
         if obs.last_time == t:
@@ -429,14 +425,8 @@ class BlendFollower(Follower):
         if rec.updated:
             self.aligner.update(obs.newest, obs.grid_time)
             self._set_targets()
-        if rec.status == WAITING:
-            status = STARTING if not self._started else HOLDING_MISSING
-        elif t - self._t_valid > s.missing_timeout:
-            status = HOLDING_MISSING
-        elif rec.status == UNKNOWN:
-            status = HOLDING_UNKNOWN
-        else:
-            status = FOLLOWING
+        status = self._safety_status(rec, t)
+        if status == FOLLOWING:
             self._started = True
         self._status = status
         if dt > 0.0:
