@@ -13,15 +13,33 @@ from .io import read_demonstrations, read_leader_stream, write_demonstrations
 
 __version__ = "0.1.0"
 
+# the model's side (fit, load, the follower) imports the compiled kernels: loaded on first use, so that
+# reading demonstrations or `coarm --help` stays quick
+_LAZY = {"fit": "model", "load": "model", "Model": "model", "Settings": "model", "Follower": "follower"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module 'coarm' has no attribute {name!r}")
+
+
 __all__ = [
     "ArmTrajectory",
     "CoarmError",
     "Demonstration",
     "DemonstrationSet",
+    "Follower",
     "InputError",
+    "Model",
     "ModelFileError",
     "SettingsError",
+    "Settings",
     "Task",
+    "fit",
+    "load",
     "read_demonstrations",
     "read_leader_stream",
     "write_demonstrations",

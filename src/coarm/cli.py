@@ -17,21 +17,8 @@ from .errors import CoarmError
 EXIT_ERROR = 1
 EXIT_USAGE = 2
 
-
-def _not_built(issue):
-    def run(args):
-        print(f"coarm {args.command}: not built yet (issue #{issue})", file=sys.stderr)
-        return EXIT_USAGE
-
-    return run
-
-
 # command name -> (help, add_arguments(parser), run(args) -> exit status)
 COMMANDS = {}
-
-
-def _placeholder(name, help, issue, add_arguments):
-    COMMANDS[name] = (f"{help} (not built yet: issue #{issue})", add_arguments, _not_built(issue))
 
 
 # -- settings as options ------------------------------------------------------------------------
@@ -356,12 +343,20 @@ def _scales(text):
 def _bench_args(p):
     p.add_argument("--json", metavar="PATH", help="also write the results as JSON (written atomically)")
     p.add_argument("--quick", action="store_true", help="seconds instead of minutes (for tests and CI)")
-    p.add_argument("--soak", action="store_true",
-                   help="instead of the benchmarks, the soak run: a million ticks through one follower (minutes)")
+    p.add_argument(
+        "--soak",
+        action="store_true",
+        help="instead of the benchmarks, the soak run: a million ticks through one follower (minutes)",
+    )
     p.add_argument("--soak-ticks", type=int, default=1_000_000, metavar="N", help="ticks of the soak run")
     p.add_argument("--plots", metavar="DIR", help="write latency histograms (PNG) into this folder")
-    p.add_argument("--scale", type=_scales, default=(1, 10), metavar="1,10",
-                   help="database and search benchmarks at these multiples of the paper's size (default 1,10)")
+    p.add_argument(
+        "--scale",
+        type=_scales,
+        default=(1, 10),
+        metavar="1,10",
+        help="database and search benchmarks at these multiples of the paper's size (default 1,10)",
+    )
 
 
 def _bench_run(args):
@@ -412,8 +407,7 @@ def _scenario_run(args):
     def say(line):
         print(f"coarm scenario: {line}", file=sys.stderr, flush=True)
 
-    write_scenario(args.output, args.name, seed=args.seed, rate=args.rate, control_rate=args.control_rate,
-                   progress=say)
+    write_scenario(args.output, args.name, seed=args.seed, rate=args.rate, control_rate=args.control_rate, progress=say)
     return 0
 
 

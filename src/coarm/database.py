@@ -547,7 +547,8 @@ class HierarchicalDatabase:
             Naming the first array that is missing, mis-shaped, out of range or
             inconsistent: a crafted file cannot make later searches index out of bounds.
         """
-        return cls(_validate_arrays(arrays))
+        with np.errstate(all="ignore"):  # a damaged file is an error below, never a warning line
+            return cls(_validate_arrays(arrays))
 
 
 #: Arrays stored in a model file, with their kind: "f" float64, "i" int64, "b" bool.

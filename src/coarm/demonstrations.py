@@ -55,9 +55,7 @@ def quaternion_norm_problem(norm, arm, unit_tolerance=UNIT_TOLERANCE):
 
 def _check_arm_name(name):
     if not isinstance(name, str) or not _NAME.match(name):
-        raise InputError(
-            f"arm name {name!r} is not valid: use letters, digits, '_' or '-', starting with a letter"
-        )
+        raise InputError(f"arm name {name!r} is not valid: use letters, digits, '_' or '-', starting with a letter")
     return name
 
 
@@ -324,8 +322,7 @@ class DemonstrationSet:
             raise InputError(f"demo label {dup!r} is used twice")
         arms = self.task.arms
         self._demos = [
-            validate_demonstration(d, arms, min_samples=min_samples, unit_tolerance=unit_tolerance)
-            for d in demos
+            validate_demonstration(d, arms, min_samples=min_samples, unit_tolerance=unit_tolerance) for d in demos
         ]
         # every demonstration must carry the same follower channels: the follower
         # commands all of them whichever demonstration it replays

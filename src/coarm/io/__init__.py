@@ -59,8 +59,7 @@ def detect_format(path):
             if probe(path):
                 return name
         raise InputError(
-            "is a folder, but not one coarm knows (a rosbag2 bag or a JIGSAWS task folder); "
-            "give --format", file=path
+            "is a folder, but not one coarm knows (a rosbag2 bag or a JIGSAWS task folder); give --format", file=path
         )
     for name, suffixes in _SUFFIXES:
         if lower.endswith(suffixes):

@@ -418,8 +418,7 @@ def read_leader_stream_csv(path, leaders=("leader",), unit_tolerance=UNIT_TOLERA
     for name in leaders:
         _require_arm(path, header_line, arms, name)
         blocks += [
-            _numbers(path, rows, lines, arms[name][c], f"{name}.{c}", missing_ok=True)[:, None]
-            for c in POSE_CHANNELS
+            _numbers(path, rows, lines, arms[name][c], f"{name}.{c}", missing_ok=True)[:, None] for c in POSE_CHANNELS
         ]
     states = np.concatenate(blocks, axis=1)
     states[~np.isfinite(states)] = np.nan
