@@ -1164,41 +1164,12 @@ class DMPIntegrator:
 
     def _run_step(self, state, dt, rate, j, out):
         dm = self.dmps
+        args = (state, dt, rate, j, self._d, self._a, self._meta, self._basis_offset, self._weights, self._goals,
+                dm.alpha_z, dm.beta_z, self.settings.crossfade_time)  # fmt: skip
         if self.backend == "numba":
-            _step_kernel(
-                state,
-                dt,
-                rate,
-                j,
-                self._d,
-                self._a,
-                self._meta,
-                self._basis_offset,
-                self._weights,
-                self._goals,
-                dm.alpha_z,
-                dm.beta_z,
-                self.settings.crossfade_time,
-                out,
-            )
+            _step_kernel(*args, out)
         else:
-            _step_numpy(
-                state,
-                dt,
-                rate,
-                j,
-                self._d,
-                self._a,
-                self._meta,
-                self._basis_offset,
-                self._weights,
-                self._goals,
-                dm.alpha_z,
-                dm.beta_z,
-                self.settings.crossfade_time,
-                self._psi,
-                out,
-            )
+            _step_numpy(*args, self._psi, out)
 
     def _run_readout(self):
         args = (self._state, self._demo, self._d, self._a, self._meta, self._out)
