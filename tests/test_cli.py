@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from coarm import cli
+from coarm.compiled import HAVE_NUMBA
 from coarm.geometry import POSE_CHANNELS
 from coarm.io import read_leader_stream, write_leader_stream_csv
 from coarm.model import load
@@ -106,6 +107,35 @@ def test_fit_follow_inspect_end_to_end_in_a_subprocess(files, tmp_path):
     assert cli.main(["follow", str(model), str(leader), "-o", str(again)]) == 0
     assert again.read_bytes() == out.read_bytes()
     assert model.read_bytes() == files[1].read_bytes()
+
+
+_BLAS_CHECK = """
+import sys
+from coarm.cli import {entry}
+status = {call}
+import numba.np.arraymath
+import scipy.linalg  # importable as usual afterwards, whatever the command did
+print(status, numba.np.arraymath._HAVE_BLAS, sys.modules["scipy.linalg.cython_blas"] is not None)
+"""
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed: there is no BLAS probe to skip")
+def test_follow_skips_numbas_blas_probe_only_in_its_own_process(files, tmp_path):
+    _, model, leader = files
+    args = ["follow", str(model), str(leader), "-o", str(tmp_path / "out.csv")]
+    path = os.pathsep.join([str(REPO / "src"), *filter(None, [os.environ.get("PYTHONPATH")])])
+    env = dict(os.environ, PYTHONPATH=path)
+    found = {}
+    for entry, call in (("console", f"(sys.argv.__setitem__(slice(1, None), {args!r}), console())[1]"),
+                        ("main", f"main({args!r})")):  # fmt: skip
+        code = _BLAS_CHECK.format(entry=entry, call=call)
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+        assert r.returncode == 0, r.stderr
+        found[entry] = r.stdout.split()
+    # the command in its own process: numba without np.dot (coarm's kernels use none), SciPy intact
+    assert found["console"] == ["0", "False", "True"]
+    # a program calling main() keeps its numba as it was
+    assert found["main"] == ["0", "True", "True"]
 
 
 def test_settings_options_are_applied(files, tmp_path, capsys):

@@ -165,10 +165,12 @@ def _follow_args(p):
 
 
 def _follow_run(args):
+    import contextlib
     import time
 
     import numpy as np
 
+    from .compiled import without_blas_probe
     from .follower import FOLLOWER_STATUS
     from .io import follower_output_columns, read_leader_stream, write_follower_output_csv
     from .model import load
@@ -176,7 +178,10 @@ def _follow_run(args):
     model = load(args.model)
     settings = _settings_from(args, model.settings)
     stream = read_leader_stream(args.leader, model.task.leaders, format=args.format, topics=args.topics)
-    follower = model.follower(settings=settings.follower, recognition=settings.recognition)
+    # in its own process the command may skip numba's BLAS probe (its kernels use none): a tenth of
+    # the time of a short stream
+    with without_blas_probe() if getattr(args, "own_process", False) else contextlib.nullcontext():
+        follower = model.follower(settings=settings.follower, recognition=settings.recognition)
     k = len(stream.t)
     start = time.perf_counter()
 
@@ -433,10 +438,21 @@ def build_parser():
     return parser
 
 
-def main(argv=None):
-    """Run the command line; returns the exit status."""
+def main(argv=None, own_process=False):
+    """Run the command line; returns the exit status.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Default: ``sys.argv[1:]``.
+    own_process : bool
+        True when this process is the ``coarm`` command itself (:func:`console`),
+        not a program calling :func:`main`: only then may a command change
+        process-wide state for speed (see :func:`coarm.compiled.without_blas_probe`).
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.own_process = bool(own_process)
     if args.command is None:
         parser.print_help()
         return EXIT_USAGE
@@ -458,3 +474,8 @@ def main(argv=None):
     except KeyboardInterrupt:
         print(f"coarm {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def console():
+    """The ``coarm`` console script and ``python -m coarm``: :func:`main` in a process of its own."""
+    return main(own_process=True)

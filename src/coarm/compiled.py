@@ -13,7 +13,9 @@ environment variable ``COARM_BACKEND`` overrides ``"auto"``.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 
 from .errors import SettingsError
 
@@ -61,3 +63,34 @@ def resolve_backend(backend="auto"):
     if backend == "numba" and not HAVE_NUMBA:
         raise SettingsError("backend 'numba' needs numba: pip install 'coarm[fast]'")
     return backend
+
+
+#: The module numba imports, once per process, to learn whether ``np.dot`` and ``np.linalg``
+#: can be compiled (they call SciPy's BLAS); importing it imports all of ``scipy.linalg``.
+_BLAS_PROBE = "scipy.linalg.cython_blas"
+
+
+@contextlib.contextmanager
+def without_blas_probe():
+    """Load numba's registries, if this process has not yet, without its BLAS probe.
+
+    numba imports its NumPy implementations on the first call of any compiled
+    function, and on that import checks for a BLAS by importing SciPy's
+    (``scipy.linalg``: about 0.13 s, a tenth of what ``coarm follow`` takes on
+    a 22 s stream). coarm's kernels use no BLAS, so a process that runs only
+    them can skip the check: inside this block the probe's module is marked
+    absent, so numba registers everything but ``np.dot`` and ``np.linalg``
+    (for the rest of the process); the mark is removed on exit, so SciPy
+    imports as usual afterwards. Only ``coarm follow`` uses this, and only in a
+    process of its own (:func:`coarm.cli.console`), around its first kernel
+    call: in a program that imports coarm, or calls :func:`coarm.cli.main`,
+    numba is left as it is.
+    """
+    hide = _numba is not None and "numba.np.arraymath" not in sys.modules and _BLAS_PROBE not in sys.modules
+    if hide:
+        sys.modules[_BLAS_PROBE] = None  # an import of a None entry raises ImportError at once
+    try:
+        yield
+    finally:
+        if hide and _BLAS_PROBE in sys.modules and sys.modules[_BLAS_PROBE] is None:
+            del sys.modules[_BLAS_PROBE]

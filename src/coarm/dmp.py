@@ -1392,13 +1392,14 @@ class DMPIntegrator:
             rad/s.
         """
         st, d, a = self._state, self._d, self._a
-        tau = self._meta[self._demo, 0]
+        tau = float(self._meta[self._demo, 0])
+        # on Python floats: a handful of numbers, where NumPy's per-call overhead would dominate
+        z = st[d : d + 3 * a].tolist()
+        e = st[2 * d + 4 * a : 2 * d + 7 * a].tolist()
         lin = ang = 0.0
-        for i in range(a):
-            z = st[d + 3 * i : d + 3 * i + 3]
-            e = st[2 * d + 4 * a + 3 * i : 2 * d + 4 * a + 3 * i + 3]
-            lin = max(lin, float(np.dot(z, z)))
-            ang = max(ang, float(np.dot(e, e)))
+        for i in range(0, 3 * a, 3):
+            lin = max(lin, z[i] * z[i] + z[i + 1] * z[i + 1] + z[i + 2] * z[i + 2])
+            ang = max(ang, e[i] * e[i] + e[i + 1] * e[i + 1] + e[i + 2] * e[i + 2])
         return math.sqrt(lin) / tau, math.sqrt(ang) / tau
 
     def get_state(self):

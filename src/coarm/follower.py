@@ -155,7 +155,7 @@ def speed_factor(delta_delta, nu_min=0.1, k_negative=40.0, k_positive=1000.0):
         The time-constant factor, in ``[nu_min, inf)``; 1 at ``Delta delta = 0``.
         Far ahead it overflows to ``inf``: a halt.
     """
-    if np.ndim(delta_delta) == 0:
+    if type(delta_delta) is float or np.ndim(delta_delta) == 0:  # the per-tick case first: no NumPy call
         dd = float(delta_delta)
         if dd > 0.0:
             try:
@@ -620,7 +620,7 @@ class Follower:
         v_max, w_max = self._limits
         out = self._pose
         for a in range(self.n_followers):
-            p, q = new[a], out[a]
+            p, q = new[a].tolist(), out[a].tolist()  # Python floats: cheaper than indexing arrays here
             dx, dy, dz = p[0] - q[0], p[1] - q[1], p[2] - q[2]
             step = math.sqrt(dx * dx + dy * dy + dz * dz)
             dot = abs(p[3] * q[3] + p[4] * q[4] + p[5] * q[5] + p[6] * q[6])
@@ -628,8 +628,9 @@ class Follower:
             fine = step == step and (v_max <= 0.0 or step <= v_max * dt * (1.0 + 1e-6) + 1e-12)
             fine = fine and (w_max <= 0.0 or angle <= w_max * dt * (1.0 + 1e-6) + 1e-12)
             if fine:
-                out[a] = p
+                out[a] = new[a]
                 continue
+            p = new[a]
             self.guarded_ticks += 1
             if not (step == step and angle < math.inf):
                 continue  # a non-finite pose: hold the last command
