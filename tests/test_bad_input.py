@@ -369,6 +369,15 @@ def test_demos_non_finite_cell(tmp_path, column, value):
     expect_error(read_demonstrations, write_lines(path, lines), 9, column, "not a finite number")
 
 
+@pytest.mark.parametrize("column", ["leader.x", "follower.z"])
+@pytest.mark.parametrize("value", ["1e200", "-2e6"])
+def test_demos_position_beyond_any_workspace(tmp_path, column, value):
+    # finite, but no position in metres: a unit error or damage, and squaring it would overflow
+    path, lines = demos_file(tmp_path)
+    set_cell(lines, 9, column, value)
+    expect_error(read_demonstrations, write_lines(path, lines), 9, column, "no position in metres", "1e+06 m")
+
+
 @pytest.mark.parametrize("column", ["t", "leader.qw", "follower.grasper"])
 def test_demos_empty_cell(tmp_path, column):
     path, lines = demos_file(tmp_path)
@@ -574,6 +583,13 @@ def test_leader_zero_norm_quaternion(tmp_path):
     for c in ("qw", "qx", "qy", "qz"):
         set_cell(lines, 7, f"leader.{c}", "0")
     expect_error(read_leader_stream, write_lines(path, lines), 7, "leader.qw", "zero", "missing reading")
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_leader_position_beyond_any_workspace(tmp_path):
+    path, lines = leader_file(tmp_path)
+    set_cell(lines, 6, "leader.y", "1e300")
+    expect_error(read_leader_stream, write_lines(path, lines), 6, "leader.y", "no position in metres")
 
 
 def test_leader_far_from_unit_quaternion(tmp_path):

@@ -390,9 +390,22 @@ def test_from_arrays_rejects_corrupted_arrays(db, name):
         HierarchicalDatabase.from_arrays(make(database.to_arrays()))
 
 
+@pytest.mark.parametrize("name", ["sample_state", "node_mean", "node_radius", "metric", "sample_elapsed"])
+def test_numbers_beyond_any_workspace_are_damage(name):
+    # finite, but beyond what any position, radius, weight or time of a model can be
+    states, demo, elapsed = random_samples(11, m=80)
+    arrays = build_database(states, demo, elapsed, SMALL).to_arrays()
+    key = next(k for k in arrays if k.endswith("." + name))
+    arrays[key] = arrays[key].copy()
+    arrays[key].reshape(-1)[-1] = 1e200
+    with pytest.raises(ModelFileError, match="beyond 1e"):
+        HierarchicalDatabase.from_arrays(arrays)
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
 @given(data=st.data())
 def test_random_corruption_is_caught_or_harmless(data):
-    """Any single changed number is a ModelFileError, or leaves a database that searches cleanly."""
+    """Any single changed number is a ModelFileError, or leaves a database that searches cleanly (no warning)."""
     from coarm.recognition import HierarchicalSearch, RecognitionSettings
 
     states, demo, elapsed = random_samples(11, m=80)

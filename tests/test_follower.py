@@ -205,13 +205,15 @@ def whole_samples_missing(follower, steady):
     return follower.run(t, burst(t, states, FAULT, 0.5))
 
 
-@pytest.mark.parametrize("column", [0, 4])
-def test_one_non_finite_coordinate_is_a_missing_sample(follower, steady, whole_samples_missing, column):
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+@pytest.mark.parametrize(("column", "values"), [(0, (np.inf, np.nan)), (4, (np.inf, np.nan)), (1, (1e300, -2e6))])
+def test_one_non_finite_coordinate_is_a_missing_sample(follower, steady, whole_samples_missing, column, values):
+    # NaN, inf, or a position no robot has (beyond 1000 km, whose square would overflow)
     e, t, states = steady
     whole = whole_samples_missing
     bad = states.copy()
     inside = (t >= FAULT) & (t < FAULT + 0.5)
-    bad[inside, column] = np.where(np.arange(inside.sum()) % 2, np.inf, np.nan)
+    bad[inside, column] = np.where(np.arange(inside.sum()) % 2, *values)
     one = follower.run(t, bad)
     check_output(one, t)
     # a sample with one bad coordinate is as missing as one with none at all

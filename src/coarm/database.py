@@ -31,7 +31,7 @@ import numpy as np
 
 from ._settings import SettingsBase, setting
 from .errors import InputError, ModelFileError
-from .geometry import DEFAULT_ORIENTATION_WEIGHT, DEFAULT_POSITION_WEIGHT, POSE_SIZE
+from .geometry import DEFAULT_ORIENTATION_WEIGHT, DEFAULT_POSITION_WEIGHT, MAX_POSITION, POSE_SIZE
 
 #: Version of the array layout written by :meth:`HierarchicalDatabase.to_arrays`.
 FORMAT_VERSION = 1
@@ -815,6 +815,9 @@ def _validate_arrays(arrays):
             v = v.astype(np.float64)
             if not np.isfinite(v).all():
                 _fail(f"array {full} holds a non-finite number")
+            if v.size and np.abs(v).max() > MAX_POSITION:
+                # positions (m), radii (m), weights and times (s) of a model are all far below this: damage
+                _fail(f"array {full} holds a number beyond {MAX_POSITION:.0e}")
         elif kind == "b":
             if v.dtype.kind != "b":
                 _fail(f"array {full} must hold booleans, has dtype {v.dtype}")

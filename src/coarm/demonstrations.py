@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-from .geometry import POSE_CHANNELS, POSE_SIZE, make_sign_continuous
+from .geometry import MAX_POSITION, POSE_CHANNELS, POSE_SIZE, make_sign_continuous
 
 #: Quaternions whose norm is within this of 1 are normalized; others are rejected.
 UNIT_TOLERANCE = 1e-3
@@ -268,6 +268,13 @@ def validate_demonstration(
         if not finite.all():
             i, c = np.argwhere(~finite)[0]
             raise demo._error(f"{_num(pose[i, c])} is not a finite number", i, f"{name}.{POSE_CHANNELS[c]}")
+        far = np.abs(pose[:, :3]) > MAX_POSITION
+        if far.any():
+            i, c = np.argwhere(far)[0]
+            raise demo._error(
+                f"{_num(pose[i, c])} is no position in metres (beyond {MAX_POSITION:.0e} m of the origin)", i,
+                f"{name}.{POSE_CHANNELS[c]}",
+            )  # fmt: skip
         with np.errstate(over="ignore"):  # a norm of 1e200 overflows to inf: refused below, without a warning
             norm = np.linalg.norm(pose[:, 3:], axis=1)
         off = np.abs(norm - 1.0) > unit_tolerance

@@ -18,6 +18,10 @@ import numpy as np
 POSE_SIZE = 7
 #: Names of the pose channels, in pose-row order.
 POSE_CHANNELS = ("x", "y", "z", "qw", "qx", "qy", "qz")
+#: Largest plausible magnitude of a position coordinate, metres (1000 km). No robot pose lies
+#: farther from its frame's origin; a larger number is a unit error or damage, and squaring
+#: differences of numbers far beyond it (1e155) overflows.
+MAX_POSITION = 1e6
 
 #: Default weight of the position term, per metre.
 DEFAULT_POSITION_WEIGHT = 1.0

@@ -58,7 +58,7 @@ import numpy as np
 from ._settings import SettingsBase, setting
 from .compiled import BACKENDS, jit, resolve_backend
 from .errors import InputError
-from .geometry import POSE_SIZE
+from .geometry import MAX_POSITION, POSE_SIZE
 
 #: Relative slack of the cut-off: the max-marginals of the nodes on the best sequence
 #: equal the best score only up to rounding (sums in another order), and they must
@@ -806,7 +806,7 @@ class ObservationWindow:
         if not t > self.last_time:
             return 0
         for v in state:  # a plain loop: no temporary array on the control path
-            if not math.isfinite(v):
+            if not -MAX_POSITION <= v <= MAX_POSITION:  # NaN, inf, or no pose at all: a missing sample
                 return 0
         last, new = self._last, self._new
         new[:] = state

@@ -39,7 +39,7 @@ from ..demonstrations import (
     quaternion_norm_problem,
 )
 from ..errors import InputError
-from ..geometry import POSE_CHANNELS
+from ..geometry import MAX_POSITION, POSE_CHANNELS
 from .atomic import atomic_open
 
 _MISSING_WORDS = {"", "nan", "-nan", "+nan", "inf", "+inf", "-inf", "infinity", "-infinity", "+infinity", "na"}
@@ -423,6 +423,15 @@ def read_leader_stream_csv(path, leaders=("leader",), unit_tolerance=UNIT_TOLERA
     states = np.concatenate(blocks, axis=1)
     states[~np.isfinite(states)] = np.nan
     for a, name in enumerate(leaders):
+        far = np.abs(states[:, 7 * a : 7 * a + 3]) > MAX_POSITION  # False where a reading is missing (NaN)
+        if far.any():
+            i, c = (int(k) for k in np.argwhere(far)[0])
+            raise InputError(
+                f"{float(states[i, 7 * a + c])!r} is no position in metres (beyond {MAX_POSITION:.0e} m of the origin)",
+                file=path,
+                line=int(lines[i]),
+                column=f"{name}.{POSE_CHANNELS[c]}",
+            )
         q = states[:, 7 * a + 3 : 7 * a + 7]  # a view: normalized in place
         with np.errstate(over="ignore"):  # a norm of 1e200 overflows to inf: refused below, without a warning
             norm = np.linalg.norm(q, axis=1)
