@@ -1123,6 +1123,7 @@ class DMPIntegrator:
         d, a = dmps.n_linear, dmps.n_arms
         self._d, self._a = d, a
         self._lay = _layout(d, a)
+        self._s_index = int(self._lay["s"])  # read every tick
         alpha = dmps.alpha_z
         meta = np.zeros((dmps.n_demos, 4))
         for j in range(dmps.n_demos):
@@ -1133,6 +1134,7 @@ class DMPIntegrator:
             meta[j, 2] = dmps.basis_width[j]
             meta[j, 3] = basis_window(n_basis, float(dmps.basis_width[j]))
         self._meta = meta
+        self._durations = [float(x) for x in meta[:, 0]]  # tau_j, read every tick
         self._weights = np.ascontiguousarray(dmps.weights)
         self._goals = np.ascontiguousarray(dmps.goal)
         self._basis_offset = np.ascontiguousarray(dmps.basis_offset)
@@ -1294,7 +1296,7 @@ class DMPIntegrator:
     @property
     def progress(self):
         """Progress ``s / tau_j`` (fraction of the demonstration travelled; may exceed 1)."""
-        return float(self._state[self._lay["s"]] / self._meta[self._demo, 0])
+        return float(self._state[self._s_index]) / self._durations[self._demo]
 
     @property
     def clock(self):
@@ -1370,7 +1372,7 @@ class DMPIntegrator:
         out
         """
         st, d, a = self._state, self._d, self._a
-        tau = self._meta[self._demo, 0]
+        tau = self._durations[self._demo]
         np.divide(st[d : d + 3 * a].reshape(a, 3), tau, out=out[:, :3])
         np.divide(st[2 * d + 4 * a : 2 * d + 7 * a].reshape(a, 3), tau, out=out[:, 3:])
         if scalar_out is not None:
@@ -1392,7 +1394,7 @@ class DMPIntegrator:
             rad/s.
         """
         st, d, a = self._state, self._d, self._a
-        tau = float(self._meta[self._demo, 0])
+        tau = self._durations[self._demo]
         # on Python floats: a handful of numbers, where NumPy's per-call overhead would dominate
         z = st[d : d + 3 * a].tolist()
         e = st[2 * d + 4 * a : 2 * d + 7 * a].tolist()

@@ -155,7 +155,7 @@ def speed_factor(delta_delta, nu_min=0.1, k_negative=40.0, k_positive=1000.0):
         The time-constant factor, in ``[nu_min, inf)``; 1 at ``Delta delta = 0``.
         Far ahead it overflows to ``inf``: a halt.
     """
-    if type(delta_delta) is float or np.ndim(delta_delta) == 0:  # the per-tick case first: no NumPy call
+    if isinstance(delta_delta, float) or np.ndim(delta_delta) == 0:  # the per-tick case first: no NumPy call
         dd = float(delta_delta)
         if dd > 0.0:
             try:
@@ -693,24 +693,31 @@ class Follower:
         self.reset()
         clock = time.perf_counter
         rec = self.recognizer.result
+        dmp = self.dmp
+        replay = self.settings.synthesis == "dmp"
+        # the per-tick outputs as local names, and the times as Python floats: bookkeeping the
+        # controller's own tick should not pay for
+        (poses, scalars, velocity, demo, phase, leader_phase, nu, rate, status, recognized, distance, node,
+         leader_time, recognized_demo, tick_seconds) = out.values()  # fmt: skip
+        times = t.tolist()
         for i in range(k):
             start = clock()
-            self.step_into(t[i], states[i])
-            out["tick_seconds"][i] = clock() - start
-            out["poses"][i] = self._pose
-            out["scalars"][i] = self._scalars
-            out["velocity"][i] = self._velocity
-            out["demo"][i] = self.dmp.demo if self.settings.synthesis == "dmp" else rec.demo
-            out["phase"][i] = self._phase_out()
-            out["leader_phase"][i] = self._leader_phase
-            out["nu"][i] = self._nu
-            out["rate"][i] = self._rate
-            out["status"][i] = self._status
-            out["recognized"][i] = rec.updated
-            out["distance"][i] = rec.distance if rec.status != WAITING else np.nan
-            out["node"][i] = rec.sequence[-1]
-            out["leader_time"][i] = rec.time
-            out["recognized_demo"][i] = rec.demo
+            self.step_into(times[i], states[i])
+            tick_seconds[i] = clock() - start
+            poses[i] = self._pose
+            scalars[i] = self._scalars
+            velocity[i] = self._velocity
+            demo[i] = dmp.demo if replay else rec.demo
+            phase[i] = self._phase_out()
+            leader_phase[i] = self._leader_phase
+            nu[i] = self._nu
+            rate[i] = self._rate
+            status[i] = self._status
+            recognized[i] = rec.updated
+            distance[i] = rec.distance if rec.status != WAITING else np.nan
+            node[i] = rec.sequence[-1]
+            leader_time[i] = rec.time
+            recognized_demo[i] = rec.demo
             if progress is not None and (i + 1) % 5000 == 0:
                 progress(i + 1, k)
         return FollowRun(

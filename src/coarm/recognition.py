@@ -314,13 +314,16 @@ class HierarchicalSearch:
         -------
         SearchResult
         """
-        window = self._check_window(window)
+        return self._search(self._check_window(window), copy)
+
+    def _search(self, window, copy=False):
+        """:meth:`search` of a window known to be valid (the online recognizer's own: no check per tick)."""
         if self.settings.search == "bruteforce":
             return self._search_reference(window, bruteforce=True)
         if self.backend == "numpy":
             return self._search_reference(window, bruteforce=False)
         window = np.ascontiguousarray(window)
-        best, n_kept = _KERNEL(
+        best, n_kept, total = _KERNEL(
             window, self._means, self._n_arms, self._wp, self._wq, self.settings.distance_weight, self._z0,
             self._out_ptr, self._out_idx, self._out_z, self._in_ptr, self._in_idx, self._in_z,
             self._offsets, self._first_child, self._child_count, self.margins, self.first_level,
@@ -328,7 +331,6 @@ class HierarchicalSearch:
             self._cons, self._next, self._pos, self._E, self._F, self._B, self._back, self._M, self._order,
             self._seq, self._kept_all, self._kept_count, self._last_scores,
         )  # fmt: skip
-        total = int(self._kept_count.sum())
         result = SearchResult(
             best,
             self._seq,
@@ -571,6 +573,8 @@ def _search_kernel(
     best : float
     n_kept : int
         Number of kept last-level nodes.
+    total : int
+        Number of kept nodes over all levels (the filled part of ``kept_all``).
     """
     w = window.shape[0]
     n_levels = offsets.shape[0] - 1
@@ -701,7 +705,7 @@ def _search_kernel(
                 last_scores[t] = F[w - 1, order[t]]
             for j in range(n):
                 pos[cons[j]] = -1
-            return best, nk
+            return best, nk, total
         nn = 0
         for t in range(nk):
             v = cons[order[t]]
@@ -761,7 +765,6 @@ class ObservationWindow:
         self._out = np.zeros((self.size, self.state_size))
         self._last = np.zeros(self.state_size)
         self._new = np.zeros(self.state_size)
-        self._quat = [slice(POSE_SIZE * a + 3, POSE_SIZE * a + 7) for a in range(self._arms)]
         self.reset()
 
     def reset(self):
@@ -805,7 +808,9 @@ class ObservationWindow:
         """
         if not t > self.last_time:
             return 0
-        for v in state:  # a plain loop: no temporary array on the control path
+        # a handful of numbers: as Python floats, every step here is cheaper than a NumPy call
+        n = state.tolist()
+        for v in n:
             if not -MAX_POSITION <= v <= MAX_POSITION:  # NaN, inf, or no pose at all: a missing sample
                 return 0
         last, new = self._last, self._new
@@ -820,23 +825,25 @@ class ObservationWindow:
             last[:] = new
             self.last_time = self.grid_time = t
             return 1
-        for q in self._quat:  # q and -q are one rotation: interpolate on the near side
-            if float(np.dot(new[q], last[q])) < 0.0:
-                new[q] *= -1.0
+        p = last.tolist()
+        for i in range(3, self.state_size, POSE_SIZE):  # q and -q are one rotation: interpolate on the near side
+            if n[i] * p[i] + n[i + 1] * p[i + 1] + n[i + 2] * p[i + 2] + n[i + 3] * p[i + 3] < 0.0:
+                n[i], n[i + 1], n[i + 2], n[i + 3] = -n[i], -n[i + 1], -n[i + 2], -n[i + 3]
+                new[i : i + 4] *= -1.0
         due = int(math.floor((t - self.grid_time) / self.period))
         if due > self.size:  # only the newest w grid samples can matter
             self.grid_time += (due - self.size) * self.period
             due = self.size
         span = t - self.last_time
+        size = self.state_size
         for _ in range(due):
             self.grid_time += self.period
             f = (self.grid_time - self.last_time) / span
-            slot = self._ring[self._head]
-            np.subtract(new, last, out=slot)
-            slot *= f
-            slot += last
-            for q in self._quat:
-                slot[q] /= math.sqrt(float(np.dot(slot[q], slot[q])))
+            x = [p[i] + f * (n[i] - p[i]) for i in range(size)]
+            for i in range(3, size, POSE_SIZE):
+                norm = math.sqrt(x[i] * x[i] + x[i + 1] * x[i + 1] + x[i + 2] * x[i + 2] + x[i + 3] * x[i + 3])
+                x[i], x[i + 1], x[i + 2], x[i + 3] = x[i] / norm, x[i + 1] / norm, x[i + 2] / norm, x[i + 3] / norm
+            self._ring[self._head] = x
             self._advance()
         last[:] = new
         self.last_time = t
@@ -1516,7 +1523,7 @@ class Recognizer:
 
     def _update(self, window, dt, elapsed):
         s = self.settings
-        res = self.search.search(window, copy=False)
+        res = self.search._search(window)  # the window is ours: finite, of the right shape
         y = window[-1]
         outputs = (
             self._t_new, self._blind_new, self._late_new, self._v_new, self._near, self._run_new, self._jumped,
@@ -1565,7 +1572,7 @@ class Recognizer:
             self._tempo.update(self._clock, self._time[best], self._var[best], s.max_rate)
         self._rate = self._tempo.rate
         self._demo = best
-        tau = self.durations[best]
+        tau = float(self.durations[best])
         t = float(self._t[best])
         r.updated = True
         r.updates += 1
