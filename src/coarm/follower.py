@@ -619,8 +619,9 @@ class Follower:
         """
         v_max, w_max = self._limits
         out = self._pose
+        news, olds = new.tolist(), out.tolist()  # Python floats: cheaper than indexing arrays here
         for a in range(self.n_followers):
-            p, q = new[a].tolist(), out[a].tolist()  # Python floats: cheaper than indexing arrays here
+            p, q = news[a], olds[a]
             dx, dy, dz = p[0] - q[0], p[1] - q[1], p[2] - q[2]
             step = math.sqrt(dx * dx + dy * dy + dz * dz)
             dot = abs(p[3] * q[3] + p[4] * q[4] + p[5] * q[5] + p[6] * q[6])
