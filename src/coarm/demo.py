@@ -27,8 +27,9 @@ TARGETS = {
     "step_mm": 0.6,
     "step_deg": 0.5,
 }
-#: Executions whose operator stays within 0.5-1.6x demonstration speed (the wander one reaches 2x).
-IN_RANGE = ("steady", "slow-pauses", "fast", "noisy", "intent-change")
+#: Executions whose operator stays within 0.5-1.6x demonstration speed (the wander one reaches 2x;
+#: the hard one wanders over 0.6-1.6x, so it counts).
+IN_RANGE = ("steady", "slow-pauses", "fast", "noisy", "intent-change", "hard")
 
 
 def check_targets(results):
