@@ -894,6 +894,15 @@ def controller_inputs(demonstrations=None, rate=500.0, seed=0):
     return fit(demos), standard_executions(demos, seed=seed, rate=rate)
 
 
+def _inputs_or_default(model, executions):
+    """``(model, executions)``, each :func:`controller_inputs`' where not given (fitted only if needed)."""
+    if model is None or executions is None:
+        fitted, standard = controller_inputs()
+        model = fitted if model is None else model
+        executions = standard if executions is None else executions
+    return model, executions
+
+
 _STATUS_INDEX = {}
 #: Ticks of each execution used by the quick controller benchmarks.
 _QUICK_TICKS = 600
@@ -1031,10 +1040,7 @@ def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disab
 
     from .compiled import resolve_backend
 
-    if model is None or executions is None:
-        fitted, standard = controller_inputs()
-        model = fitted if model is None else model
-        executions = standard if executions is None else executions
+    model, executions = _inputs_or_default(model, executions)
     if quick:
         repeats = 1
     inputs = _execution_inputs(executions, _QUICK_TICKS if quick else None)
@@ -1127,10 +1133,7 @@ def online_recognition_benchmark(model=None, executions=None, repeats=3, quick=F
     from .compiled import resolve_backend
     from .recognition import Recognizer
 
-    if model is None or executions is None:
-        fitted, standard = controller_inputs()
-        model = fitted if model is None else model
-        executions = standard if executions is None else executions
+    model, executions = _inputs_or_default(model, executions)
     if quick:
         repeats = 1
     inputs = _execution_inputs(executions, _QUICK_TICKS if quick else None)
@@ -1298,10 +1301,7 @@ def follow_realtime_benchmark(model=None, executions=None, runs=3, long_duration
 
     from .io import write_leader_stream_csv
 
-    if model is None or executions is None:
-        fitted, standard = controller_inputs()
-        model = fitted if model is None else model
-        executions = standard if executions is None else executions
+    model, executions = _inputs_or_default(model, executions)
     if quick:
         runs, long_duration = 1, 10.0
     steady = executions["steady"] if "steady" in executions else next(iter(executions.values()))
@@ -1430,10 +1430,7 @@ def soak_benchmark(n_ticks=1_000_000, model=None, executions=None, warmup=0.1, t
     from .follower import FOLLOWER_STATUS
 
     _STATUS_INDEX.update({name: i for i, name in enumerate(FOLLOWER_STATUS)})
-    if model is None or executions is None:
-        fitted, standard = controller_inputs()
-        model = fitted if model is None else model
-        executions = standard if executions is None else executions
+    model, executions = _inputs_or_default(model, executions)
     n = int(n_ticks)
     if n < 10:
         raise ValueError(f"a soak needs at least 10 ticks, got {n}")

@@ -57,6 +57,7 @@ from ._settings import SettingsBase, setting
 from .compiled import jit
 from .dmp import DMPIntegrator
 from .geometry import (
+    DEFAULT_ORIENTATION_WEIGHT,
     POSE_SIZE,
     quaternion_angle,
     quaternion_conjugate,
@@ -731,7 +732,7 @@ def nearest_progress(dmps, demo, poses, elapsed, window, backend="numpy"):
 
     Candidates are the demonstrated follower samples within ``window`` seconds of
     ``elapsed``; the distance is summed over follower arms (position in metres
-    plus 0.03 m per radian), and ties (a follower at rest over a stretch of the
+    plus ``DEFAULT_ORIENTATION_WEIGHT``, 0.03 m, per radian), and ties (a follower at rest over a stretch of the
     demonstration) go to the sample nearest in time to ``elapsed``.
 
     Parameters
@@ -773,7 +774,9 @@ def _nearest_sample(value, elapsed_all, a, b, poses, n_arms, d, elapsed):
     block = value[a:b]
     pos = block[:, : 3 * n_arms].reshape(-1, n_arms, 3)
     quat = block[:, d:].reshape(-1, n_arms, 4)
-    dist = np.linalg.norm(pos - poses[None, :, :3], axis=2) + 0.03 * quaternion_angle(quat, poses[None, :, 3:])
+    dist = np.linalg.norm(pos - poses[None, :, :3], axis=2) + DEFAULT_ORIENTATION_WEIGHT * quaternion_angle(
+        quat, poses[None, :, 3:]
+    )
     cost = dist.sum(axis=1)
     ties = np.flatnonzero(cost <= cost.min() + _NEAREST_TIE)
     return a + int(ties[np.argmin(np.abs(elapsed_all[a + ties] - elapsed))])
@@ -795,7 +798,8 @@ def _nearest_sample_loops(value, elapsed_all, a, b, poses, n_arms, d, elapsed):
                     value[i, o] * poses[k, 3] + value[i, o + 1] * poses[k, 4] + value[i, o + 2] * poses[k, 5]
                     + value[i, o + 3] * poses[k, 6]
                 )  # fmt: skip
-                c += math.sqrt(dx * dx + dy * dy + dz * dz) + 0.03 * 2.0 * math.acos(min(dot, 1.0))
+                angle = 2.0 * math.acos(min(dot, 1.0))
+                c += math.sqrt(dx * dx + dy * dy + dz * dz) + DEFAULT_ORIENTATION_WEIGHT * angle
             if sweep == 0:
                 best = min(best, c)
             elif c <= best + 1e-4 and abs(elapsed_all[i] - elapsed) < gap:

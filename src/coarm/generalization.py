@@ -49,7 +49,7 @@ from .follower import (
     Follower,
     speed_factor,
 )
-from .geometry import POSE_SIZE
+from .geometry import POSE_SIZE, pose_distance
 
 #: Blend weights below this (with no target weight) drop their demonstration from the blend.
 _DROP_WEIGHT = 1e-4
@@ -101,7 +101,6 @@ def _align_numpy(y, states, offsets, n_arms, wp, wq, cost, lo, hi, best, n_obs, 
     ``D / (n_obs + 1)`` (mean distance per observation), ``out_local`` the
     distance of the newest observation at the best end.
     """
-    o = y.reshape(n_arms, POSE_SIZE)
     for j in range(len(offsets) - 1):
         start, n_j = int(offsets[j]), int(offsets[j + 1] - offsets[j])
         if n_obs == 0:
@@ -109,10 +108,7 @@ def _align_numpy(y, states, offsets, n_arms, wp, wq, cost, lo, hi, best, n_obs, 
         else:
             new_lo, new_hi = max(0, int(best[j]) - band), min(n_j, int(best[j]) + band + 1)
         m = np.arange(new_lo, new_hi)
-        s = states[start + m].reshape(len(m), n_arms, POSE_SIZE)
-        dp = np.sqrt(np.sum((s[:, :, :3] - o[None, :, :3]) ** 2, axis=-1))
-        dot = np.minimum(np.abs(np.sum(s[:, :, 3:] * o[None, :, 3:], axis=-1)), 1.0)
-        c = np.sum(wp * dp + wq * 2.0 * np.arccos(dot), axis=-1)
+        c = pose_distance(states[start + m], y, wp, wq)
         if n_obs == 0:
             d = c.copy()
         else:

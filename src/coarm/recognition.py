@@ -58,7 +58,7 @@ import numpy as np
 from ._settings import SettingsBase, setting
 from .compiled import BACKENDS, jit, resolve_backend
 from .errors import InputError
-from .geometry import MAX_POSITION, POSE_SIZE
+from .geometry import MAX_POSITION, POSE_SIZE, pose_distance
 
 #: Relative slack of the cut-off: the max-marginals of the nodes on the best sequence
 #: equal the best score only up to rounding (sums in another order), and they must
@@ -395,11 +395,8 @@ class HierarchicalSearch:
 
     def _emissions(self, window, nodes):
         """``-K_d d(y_i, mean(v))`` for every window sample and node: shape (w, n)."""
-        x = window[:, None, :].reshape(len(window), 1, self._n_arms, POSE_SIZE)
-        y = self._means[nodes][None].reshape(1, len(nodes), self._n_arms, POSE_SIZE)
-        dp = np.sqrt(np.sum((x[..., :3] - y[..., :3]) ** 2, axis=-1))
-        dq = 2.0 * np.arccos(np.minimum(np.abs(np.sum(x[..., 3:] * y[..., 3:], axis=-1)), 1.0))
-        return -self.settings.distance_weight * np.sum(self._wp * dp + self._wq * dq, axis=-1)
+        return -self.settings.distance_weight * pose_distance(window[:, None, :], self._means[nodes][None], self._wp,
+                                                              self._wq)  # fmt: skip
 
     def _search_reference(self, window, bruteforce):
         db = self.database
@@ -919,7 +916,8 @@ def leader_runs(database, tolerance):
     step = np.zeros(m + 1)
     same = demo[1:] == demo[:-1]
     gap = np.where(same, np.diff(elapsed), 1.0)
-    step[1:-1] = np.where(same, _distances_pairwise(original[1:], original[:-1], db) / gap, 0.0)
+    moved = pose_distance(original[1:], original[:-1], db.position_weight, db.orientation_weight)
+    step[1:-1] = np.where(same, moved / gap, 0.0)
     # a sample's speed: the mean of the steps on either side within its demonstration
     ends = np.concatenate([[True], ~same, [True]])
     both = (~ends[:-1]).astype(float) + (~ends[1:]).astype(float)
@@ -943,16 +941,6 @@ def leader_runs(database, tolerance):
     }
 
 
-def _distances_pairwise(a, b, database):
-    """Pose distance between corresponding rows of ``a`` and ``b`` (n, 7 L)."""
-    n_arms = database.n_arms
-    x = a.reshape(len(a), n_arms, POSE_SIZE)
-    y = b.reshape(len(b), n_arms, POSE_SIZE)
-    dp = np.linalg.norm(x[..., :3] - y[..., :3], axis=-1)
-    dot = np.minimum(np.abs(np.sum(x[..., 3:] * y[..., 3:], axis=-1)), 1.0)
-    return np.sum(database.position_weight * dp + database.orientation_weight * 2.0 * np.arccos(dot), axis=-1)
-
-
 def _run_starts(state, joinable, database, tolerance):
     """Mark run starts: a run goes on while samples are joinable and its path stays within ``tolerance``.
 
@@ -963,7 +951,8 @@ def _run_starts(state, joinable, database, tolerance):
     """
     m = len(state)
     steps = np.zeros(m)
-    steps[1:] = np.where(joinable[1:], _distances_pairwise(state[1:], state[:-1], database), np.inf)
+    moved = pose_distance(state[1:], state[:-1], database.position_weight, database.orientation_weight)
+    steps[1:] = np.where(joinable[1:], moved, np.inf)
     path = np.cumsum(np.where(np.isfinite(steps), steps, 0.0))
     breaks = np.concatenate([np.flatnonzero(~np.isfinite(steps)), [m]])
     starts = np.zeros(m, bool)
@@ -996,7 +985,7 @@ def _track_reference(
         node_score = np.zeros(0)
     demo = run_demo[idx]
     lo, hi = run_lo[idx], run_hi[idx]
-    ds = _distances(run_state[idx], y, n_arms, wp, wq)
+    ds = pose_distance(run_state[idx], y, wp, wq)
     out_near[:] = np.inf
     np.minimum.at(out_near, demo, ds)
     e = ds - out_near[demo]
@@ -1030,7 +1019,7 @@ def _track_reference(
     for d in range(n_demos):
         r = prev_run[d]
         if r >= 0 and np.isfinite(out_near[d]):
-            still[d] = _distances(run_state[r : r + 1], y, n_arms, wp, wq)[0] <= out_near[d] + 2.0 * tolerance
+            still[d] = pose_distance(run_state[r], y, wp, wq) <= out_near[d] + 2.0 * tolerance
     upper = np.where(still[demo], pred, np.maximum(pred, (t_late + rate * dt)[demo]))
     ahead = np.maximum(at - upper, 0.0)
     behind = np.maximum(pred - at, 0.0)
@@ -1068,13 +1057,23 @@ def _track_reference(
     _summarize(out_v, out_near, current, summary)
 
 
-def _distances(states, y, n_arms, wp, wq):
-    """Pose distance of every row of ``states`` (n, 7 L) to ``y`` (7 L,)."""
-    s = states.reshape(len(states), n_arms, POSE_SIZE)
-    o = y.reshape(n_arms, POSE_SIZE)
-    dp = np.sqrt(np.sum((s[:, :, :3] - o[None, :, :3]) ** 2, axis=-1))
-    dot = np.minimum(np.abs(np.sum(s[:, :, 3:] * o[None, :, 3:], axis=-1)), 1.0)
-    return np.sum(wp * dp + wq * 2.0 * np.arccos(dot), axis=-1)
+def _row_distance(states, r, y, n_arms, wp, wq):
+    """Pose distance of row ``r`` of ``states`` (n, 7 L) to ``y`` (7 L,) (compiled with numba, for the kernels)."""
+    ds = 0.0
+    for a in range(n_arms):
+        o = POSE_SIZE * a
+        dx = states[r, o] - y[o]
+        dy = states[r, o + 1] - y[o + 1]
+        dz = states[r, o + 2] - y[o + 2]
+        dot = abs(
+            states[r, o + 3] * y[o + 3] + states[r, o + 4] * y[o + 4]
+            + states[r, o + 5] * y[o + 5] + states[r, o + 6] * y[o + 6]
+        )  # fmt: skip
+        ds += wp * math.sqrt(dx * dx + dy * dy + dz * dz) + wq * 2.0 * math.acos(min(dot, 1.0))
+    return ds
+
+
+_ROW_DISTANCE = jit(_row_distance)
 
 
 def _track_kernel(
@@ -1126,17 +1125,7 @@ def _track_kernel(
     for k in range(n_kept):  # pass 1: every demo's best distance
         v = kept[k]
         for r in range(run_start[v], run_stop[v]):
-            ds = 0.0
-            for a in range(n_arms):
-                o = POSE_SIZE * a
-                dx = run_state[r, o] - y[o]
-                dy = run_state[r, o + 1] - y[o + 1]
-                dz = run_state[r, o + 2] - y[o + 2]
-                dot = abs(
-                    run_state[r, o + 3] * y[o + 3] + run_state[r, o + 4] * y[o + 4]
-                    + run_state[r, o + 5] * y[o + 5] + run_state[r, o + 6] * y[o + 6]
-                )  # fmt: skip
-                ds += wp * math.sqrt(dx * dx + dy * dy + dz * dz) + wq * 2.0 * math.acos(min(dot, 1.0))
+            ds = _ROW_DISTANCE(run_state, r, y, n_arms, wp, wq)
             run_dist[r] = ds
             d = run_demo[r]
             if ds < out_near[d]:
@@ -1147,17 +1136,7 @@ def _track_kernel(
         out_blind[d] = 0.0
         r = prev_run[d]
         if r >= 0 and out_near[d] < np.inf:
-            ds = 0.0
-            for a in range(n_arms):
-                o = POSE_SIZE * a
-                dx = run_state[r, o] - y[o]
-                dy = run_state[r, o + 1] - y[o + 1]
-                dz = run_state[r, o + 2] - y[o + 2]
-                dot = abs(
-                    run_state[r, o + 3] * y[o + 3] + run_state[r, o + 4] * y[o + 4]
-                    + run_state[r, o + 5] * y[o + 5] + run_state[r, o + 6] * y[o + 6]
-                )  # fmt: skip
-                ds += wp * math.sqrt(dx * dx + dy * dy + dz * dz) + wq * 2.0 * math.acos(min(dot, 1.0))
+            ds = _ROW_DISTANCE(run_state, r, y, n_arms, wp, wq)
             if ds <= out_near[d] + 2.0 * tolerance:
                 out_blind[d] = 1.0
     for k in range(n_kept):  # pass 2: the pose's own timing, and the best run, per demo
