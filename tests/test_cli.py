@@ -339,3 +339,17 @@ def test_inspect_into_a_closed_pipe_is_quiet(files):
     err = p.stderr.read().decode()
     p.wait(timeout=60)
     assert "Traceback" not in err and "BrokenPipeError" not in err, err
+
+
+def test_evaluate_reads_real_data_before_the_suite(tmp_path, capsys):
+    # A bad --jigsaws folder fails at once with one line, before minutes of built-in executions.
+    from test_io_jigsaws import _task_folder
+
+    folder, _ = _task_folder(tmp_path, users=("D",), trials=1, task="Suturing")
+    out_json = tmp_path / "report.json"
+    status, out, err = main(capsys, "evaluate", "--quick", "--jigsaws", folder, "--json", out_json)
+    line = assert_error(status, err, out_json)  # one line: no progress, nothing ran
+    assert "at least two trials, found 1" in line and out == ""
+    status, out, err = main(capsys, "evaluate", "--quick", "--peeling", tmp_path / "missing.mat")
+    line = assert_error(status, err)
+    assert "missing.mat" in line and out == ""

@@ -210,3 +210,29 @@ def test_scale_report_on_a_few_trials(tmp_path):
     assert r["build_seconds"] > 0 and r["model_bytes"] > 1000
     assert r["levels"] >= 2 and r["last_level_nodes"] <= r["nodes"]
     assert r["ticks"] == demos[0].n_samples and 0 < r["tick_us"]["median"] <= r["tick_us"]["p99"]
+
+
+def test_jigsaws_with_one_user_holds_out_each_trial():
+    # The Suturing copy holds one expert's five trials: no user can be held out, so each trial is.
+    path = shared_data("jigsaws", "Suturing")
+    r = evaluate_jigsaws(path, max_trials=3, max_seconds=10.0, variants={"coarm": {}}, scale=False)
+    json.dumps(r)
+    labels = ["Suturing_D001", "Suturing_D002", "Suturing_D003"]
+    assert r["data"]["users"] == ["D"] and r["data"]["trials"] == 3
+    assert r["protocol"].startswith("leave-one-trial-out") and "pooled per trial" in r["protocol"]
+    assert sorted(r["summary"]["groups"]) == labels == sorted(r["fit_seconds"]) == sorted(r["trials"])
+    for group in r["summary"]["groups"].values():
+        assert group["coarm"]["ticks"] == 301  # 10 s at the trial's own 30 Hz
+        assert np.isfinite(group["coarm"]["position_error_mm"]["median"])
+    # the table widens its group column to the trial labels
+    rows = format_held_out(r["summary"]).splitlines()
+    assert any(row.startswith("Suturing_D001 coarm ") for row in rows)
+
+
+def test_jigsaws_with_one_trial_is_one_clear_error(tmp_path):
+    from coarm import InputError
+    from test_io_jigsaws import _task_folder
+
+    folder, _ = _task_folder(tmp_path, users=("D",), trials=1, task="Suturing")
+    with pytest.raises(InputError, match="at least two trials, found 1"):
+        evaluate_jigsaws(folder, scale=False)

@@ -253,7 +253,11 @@ def _evaluate_args(p):
     p.add_argument("--plots", metavar="DIR", help="also write comparison figures to this folder")
     p.add_argument("--quick", action="store_true", help="three executions, no HMM baseline (seconds, for CI)")
     p.add_argument("--seed", type=int, default=0, help="seed of the built-in demonstrations and operators")
-    p.add_argument("--jigsaws", metavar="DIR", help="also evaluate leave-one-user-out on a JIGSAWS task folder")
+    p.add_argument(
+        "--jigsaws",
+        metavar="DIR",
+        help="also evaluate on a JIGSAWS task folder: leave-one-user-out (leave-one-trial-out where it holds one user)",
+    )
     p.add_argument("--peeling", metavar="FILE", help="also evaluate on the peeling recordings (.mat)")
 
 
@@ -270,6 +274,12 @@ def _write_json(path, document):
 def _evaluate_run(args):
     from . import evaluation
 
+    # Read the real recordings first: bad input should fail in a second, not after the built-in suite.
+    real = {}
+    if args.jigsaws:
+        real["jigsaws"] = evaluation.read_jigsaws_task(args.jigsaws)
+    if args.peeling:
+        real["peeling"] = evaluation.read_peeling_sequences(args.peeling)
     report, extra = evaluation.evaluate_builtin(
         seed=args.seed, quick=args.quick, progress=lambda text: _say("evaluate", text)
     )
@@ -278,14 +288,14 @@ def _evaluate_run(args):
     print("\n## Recognition: coarm and the baselines\n")
     print(evaluation.baselines_table(report["baselines"]))
     for option, name, title in (
-        (args.jigsaws, "jigsaws", "JIGSAWS leave-one-user-out (right tool leads, left follows)"),
-        (args.peeling, "peeling", "Peeling, fit on one sequence and run the other"),
+        (args.jigsaws, "jigsaws", "JIGSAWS (right tool leads, left tool follows)"),
+        (args.peeling, "peeling", "Peeling (active arm leads, passive arm follows)"),
     ):
         if option:
             evaluate = getattr(evaluation, f"evaluate_{name}")
-            result = evaluate(option, progress=lambda text: _say("evaluate", text))
+            result = evaluate(option, demos=real[name], progress=lambda text: _say("evaluate", text))
             report[name] = result
-            print(f"\n## {title}\n")
+            print(f"\n## {title}: {result['protocol'].split(';')[0]}\n")
             print("```")
             print(evaluation.format_held_out(result["summary"]))
             print("```")

@@ -891,15 +891,17 @@ def _latency(records, method):
 def format_held_out(summary, title=""):
     """The tables of :func:`summarize_held_out` as text: one row per group and method."""
     lines = [title] if title else []
-    head = f"{'group':<10} {'method':<26} {'pos med':>8} {'pos p95':>8} {'ang med':>8} {'ang p95':>8} {'held':>6}"
-    lines += [head, "-" * len(head)]
     rows = list(summary["groups"].items()) + [("overall", summary["overall"])]
+    gw = max(10, *(len(str(g)) for g, _ in rows))  # groups may be trial labels, e.g. Suturing_D001
+    mw = max(26, *(len(m) for _, methods in rows for m in methods))
+    head = f"{'group':<{gw}} {'method':<{mw}} {'pos med':>8} {'pos p95':>8} {'ang med':>8} {'ang p95':>8} {'held':>6}"
+    lines += [head, "-" * len(head)]
     for g, methods in rows:
         for m, s in methods.items():
             held = f"{s['holding_fraction'] * 100:5.1f}%" if "holding_fraction" in s else "     -"
             p, a = s["position_error_mm"], s["orientation_error_deg"]
             lines.append(
-                f"{g:<10} {m:<26} {p['median']:8.1f} {p['p95']:8.1f} {a['median']:8.1f} {a['p95']:8.1f} {held}"
+                f"{g:<{gw}} {m:<{mw}} {p['median']:8.1f} {p['p95']:8.1f} {a['median']:8.1f} {a['p95']:8.1f} {held}"
             )
     lines.append("(position error mm, orientation error degrees; median and 95th percentile over ticks)")
     return "\n".join(lines)
@@ -968,12 +970,43 @@ def scale_report(demos, settings, run_demo=0, rate=None):
     }
 
 
+def read_jigsaws_task(path):
+    """A JIGSAWS task folder as the held-out evaluations read it: ``psm_right`` leads, ``psm_left`` follows.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+
+    Returns
+    -------
+    DemonstrationSet
+        One demonstration per trial, validated; :class:`InputError` on bad
+        input or fewer than two trials (nothing to hold out).
+    """
+    from .demonstrations import Task
+    from .io import read_demonstrations
+
+    demos = read_demonstrations(path, format="jigsaws", task=Task(("psm_right",), ("psm_left",)))
+    _need_two_trials(path, len(demos))
+    return demos
+
+
+def _need_two_trials(path, n):
+    if n < 2:
+        from .errors import InputError
+
+        raise InputError(f"{path}: a held-out evaluation needs at least two trials, found {n}")
+
+
 def evaluate_jigsaws(path, users=None, max_trials=None, max_seconds=None, settings=None, variants=None, rate=None,
-                     scale=True, progress=None, return_runs=False):  # fmt: skip
+                     scale=True, progress=None, return_runs=False, demos=None):  # fmt: skip
     """Leave-one-user-out on a JIGSAWS task: the right tool leads, the left tool follows.
 
     For each user, the model is fitted to the other users' trials and every
-    trial of the held-out user is run as an execution: its ``psm_right`` stream
+    trial of the held-out user is run as an execution. Where the folder holds
+    one user only (the JIGSAWS Suturing copy here: one expert, five trials) no
+    user can be held out, and each trial is held out in turn instead
+    (leave-one-trial-out, said in ``protocol``). A held-out trial's ``psm_right`` stream
     (30 Hz, at its own time stamps, or interpolated to ``rate``) leads, and the
     follower's ``psm_left`` poses are compared at every tick with what the
     surgeon's left tool did, next to the baselines (:data:`BASELINES`).
@@ -1000,25 +1033,28 @@ def evaluate_jigsaws(path, users=None, max_trials=None, max_seconds=None, settin
         ``progress(text)``.
     return_runs : bool
         Also return the per-trial records with runs and baseline poses (for plots).
+    demos : DemonstrationSet, optional
+        The folder already read (:func:`read_jigsaws_task`; a caller that
+        validates its inputs before a long run); default: read ``path``.
 
     Returns
     -------
     result : dict
         JSON-able: ``data``, ``protocol``, ``settings``, ``variants``,
         ``summary`` (:func:`summarize_held_out`, grouped by user), ``trials``
-        (per-trial medians), ``fit_seconds`` (per held-out user), ``latency``
+        (per-trial medians), ``fit_seconds`` (per held-out user or trial), ``latency``
         (per variant, all ticks), ``scale``.
     records : list of dict
         Only with ``return_runs``.
     """
-    from .demonstrations import DemonstrationSet, Task
-    from .io import read_demonstrations
+    from .demonstrations import DemonstrationSet
     from .io.jigsaws import jigsaws_user
     from .model import Settings
 
     base = Settings().replace(**REAL_DATA_SETTINGS) if settings is None else settings
     variants = REAL_VARIANTS if variants is None else variants
-    demos = read_demonstrations(path, format="jigsaws", task=Task(("psm_right",), ("psm_left",)))
+    if demos is None:
+        demos = read_jigsaws_task(path)
     by_user = {}
     for d in demos:
         by_user.setdefault(jigsaws_user(d.label), []).append(d)
@@ -1034,15 +1070,23 @@ def evaluate_jigsaws(path, users=None, max_trials=None, max_seconds=None, settin
     if max_trials is not None:
         by_user = {u: ds[: int(max_trials)] for u, ds in by_user.items()}
     selected = DemonstrationSet([d for ds in by_user.values() for d in ds], demos.task)
+    _need_two_trials(path, len(selected))
+    if len(by_user) >= 2:
+        protocol, folds, group_of = "leave-one-user-out", by_user, jigsaws_user
+    else:
+        # One surgeon only: hold out each trial in turn (the folds are then trials).
+        protocol, group_of = "leave-one-trial-out (one user only)", None
+        folds = {d.label: [d] for d in selected}
     records, fit_seconds = [], {}
-    for u in by_user:
+    for held in folds:
         if progress is not None:
-            progress(f"user {u} held out: fitting on {sum(len(v) for k, v in by_user.items() if k != u)} trials")
-        train = DemonstrationSet([d for k, ds in by_user.items() if k != u for d in ds], demos.task)
-        recs = evaluate_held_out(train, by_user[u], base, variants, rate, max_seconds, progress, return_runs)
-        fit_seconds[u] = recs[0].pop("fit_seconds")
+            n = sum(len(v) for k, v in folds.items() if k != held)
+            progress(f"{'user' if group_of else 'trial'} {held} held out: fitting on {n} trials")
+        train = DemonstrationSet([d for k, ds in folds.items() if k != held for d in ds], demos.task)
+        recs = evaluate_held_out(train, folds[held], base, variants, rate, max_seconds, progress, return_runs)
+        fit_seconds[held] = recs[0].pop("fit_seconds")
         records += recs
-    summary = summarize_held_out(records, groups=jigsaws_user)
+    summary = summarize_held_out(records, groups=group_of)
     result = {
         "data": {
             "path": str(path),
@@ -1052,8 +1096,9 @@ def evaluate_jigsaws(path, users=None, max_trials=None, max_seconds=None, settin
             "users": list(by_user),
             "samples": int(selected.n_samples),
         },  # fmt: skip
-        "protocol": "leave-one-user-out; every tick of every held-out trial; errors against the recorded "
-        "psm_left pose at that tick (position mm, full rotation angle degrees), ticks pooled per user and overall",
+        "protocol": f"{protocol}; every tick of every held-out trial; errors against the recorded "
+        "psm_left pose at that tick (position mm, full rotation angle degrees), ticks pooled per "
+        f"{'user' if group_of else 'trial'} and overall",
         "settings": base.to_dict(),
         "variants": variants,
         "summary": summary,
@@ -1068,8 +1113,31 @@ def evaluate_jigsaws(path, users=None, max_trials=None, max_seconds=None, settin
     return (result, records) if return_runs else result
 
 
+def read_peeling_sequences(path):
+    """The peeling recordings as the held-out evaluation reads them (two sequences at least).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        ``proc-data-noObj.mat``.
+
+    Returns
+    -------
+    DemonstrationSet
+        :class:`InputError` on bad input or fewer than two sequences.
+    """
+    from .io import read_demonstrations
+
+    demos = read_demonstrations(path, format="peeling")
+    if len(demos) < 2:
+        from .errors import InputError
+
+        raise InputError(f"{path}: the peeling evaluation needs two sequences, the file holds {len(demos)}")
+    return demos
+
+
 def evaluate_peeling(path, settings=None, variants=None, rate=None, max_seconds=None, progress=None,
-                     return_runs=False):  # fmt: skip
+                     return_runs=False, demos=None):  # fmt: skip
     """Both ways on the peeling recordings: fit on one sequence, run the other; the active arm leads.
 
     With one training sequence, baseline (a) is that sequence's passive-arm pose
@@ -1083,6 +1151,8 @@ def evaluate_peeling(path, settings=None, variants=None, rate=None, max_seconds=
         Default :data:`PEELING_VARIANTS`.
     settings, rate, max_seconds, progress, return_runs
         As for :func:`evaluate_jigsaws`.
+    demos : DemonstrationSet, optional
+        The file already read (:func:`read_peeling_sequences`); default: read ``path``.
 
     Returns
     -------
@@ -1093,16 +1163,11 @@ def evaluate_peeling(path, settings=None, variants=None, rate=None, max_seconds=
         Only with ``return_runs``.
     """
     from .demonstrations import DemonstrationSet
-    from .io import read_demonstrations
     from .model import Settings
 
     base = Settings().replace(**REAL_DATA_SETTINGS) if settings is None else settings
     variants = PEELING_VARIANTS if variants is None else variants
-    demos = read_demonstrations(path, format="peeling")
-    if len(demos) < 2:
-        from .errors import InputError
-
-        raise InputError(f"{path}: the peeling evaluation needs two sequences, the file holds {len(demos)}")
+    demos = read_peeling_sequences(path) if demos is None else demos
     records, fit_seconds = [], {}
     for k, held_out in enumerate(demos):
         train = DemonstrationSet([d for j, d in enumerate(demos) if j != k], demos.task)
