@@ -166,7 +166,12 @@ def test_bad_setting_values_are_one_line(files, tmp_path, capsys):
     demos, model, leader = files
     out = tmp_path / "m.npz"
     status, _, err = main(capsys, "fit", demos, "-o", out, "--spread-threshold", "-1")
-    assert "spread_threshold" in assert_error(status, err, out)
+    # the option as typed, not the field behind it
+    assert assert_error(status, err, out) == "coarm fit: error: --spread-threshold must be >= 0.0, got -1.0"
+    status, _, err = main(capsys, "follow", model, leader, "-o", tmp_path / "o.csv", "--unknown-distance", "inf")
+    assert assert_error(status, err, tmp_path / "o.csv").endswith("--unknown-distance must be a finite number, got inf")
+    status, _, err = main(capsys, "fit", demos, "-o", out, "--distance-weight", "inf")
+    assert "--distance-weight must be a finite number" in assert_error(status, err, out)
     with pytest.raises(SystemExit) as info:  # not a number: argparse's usage error, exit 2
         cli.main(["fit", str(demos), "-o", str(out), "--window", "three"])
     assert info.value.code == 2 and not out.exists()
@@ -353,3 +358,49 @@ def test_evaluate_reads_real_data_before_the_suite(tmp_path, capsys):
     status, out, err = main(capsys, "evaluate", "--quick", "--peeling", tmp_path / "missing.mat")
     line = assert_error(status, err)
     assert "missing.mat" in line and out == ""
+
+
+def test_outputs_that_must_not_be_written_are_refused_before_any_work(files, tmp_path, capsys):
+    demos, model, leader = files
+    before = demos.read_bytes()
+    # onto its own input
+    status, _, err = main(capsys, "fit", demos, "-o", demos)
+    assert "is an input of the command" in assert_error(status, err) and demos.read_bytes() == before
+    status, _, err = main(capsys, "follow", model, leader, "-o", leader)
+    assert "is an input of the command" in assert_error(status, err)
+    # onto a pipe (or a device): renaming onto it would replace it
+    fifo = tmp_path / "pipe.npz"
+    os.mkfifo(fifo)
+    status, _, err = main(capsys, "fit", demos, "-o", fifo)
+    assert "not a regular file" in assert_error(status, err)
+    assert fifo.is_fifo()
+    # a folder where a file goes, a file where a folder goes
+    a_file = tmp_path / "a-file"
+    a_file.write_text("keep")
+    for args in (["demo", "-o", a_file], ["evaluate", "--quick", "--plots", a_file],
+                 ["bench", "--quick", "--plots", a_file], ["scenario", "peg-transfer", "-o", a_file]):  # fmt: skip
+        status, out, err = main(capsys, *args)
+        assert "exists and is not a folder" in assert_error(status, err), args
+        assert out == "" and a_file.read_text() == "keep"
+    for args in (["evaluate", "--quick", "--json", tmp_path / "no" / "r.json"],
+                 ["bench", "--quick", "--json", tmp_path / "no" / "r.json"]):  # fmt: skip
+        status, out, err = main(capsys, *args)
+        assert "does not exist" in assert_error(status, err) and out == "", args
+
+
+def test_follow_names_the_models_leader_arms(files, tmp_path, capsys):
+    _, model, leader = files
+    renamed = tmp_path / "renamed.csv"
+    renamed.write_text(leader.read_text().replace("leader.", "tool."))
+    status, _, err = main(capsys, "follow", model, renamed, "-o", tmp_path / "o.csv")
+    line = assert_error(status, err, tmp_path / "o.csv")
+    assert "no columns for arm 'leader' (arms in the file: tool); the model's leader arm(s): leader" in line
+    status, _, err = main(capsys, "follow", model, tmp_path, "-o", tmp_path / "o.csv")
+    assert "is a folder, not a rosbag2 bag" in assert_error(status, err, tmp_path / "o.csv")
+
+
+def test_empty_arm_names_are_refused(files, tmp_path, capsys):
+    demos, _, _ = files
+    status, _, err = main(capsys, "fit", demos, "-o", tmp_path / "m.npz", "--leader", "")
+    assert "--leader: no arm named" in assert_error(status, err, tmp_path / "m.npz")
+

@@ -130,8 +130,11 @@ def test_users_exclude_users_and_trials_select(tmp_path):
     assert jigsaws_users(read_jigsaws(task_folder, users=["b", "D"])) == ["B", "B", "D", "D"]
     assert jigsaws_users(read_jigsaws(task_folder, exclude_users="B,C")) == ["D", "D"]
     assert read_jigsaws(task_folder, trials=["Knot_Tying_B002"]).labels == ["Knot_Tying_B002"]
-    with pytest.raises(InputError, match=r"no trial matches users Z \(users present: B, C, D\)"):
-        read_jigsaws(task_folder, users="Z")
+    # a letter with no trials is refused, even beside good ones: a typo must not select or exclude nothing
+    for option in ({"users": "Z"}, {"users": "B,Z"}, {"exclude_users": "Z"}):
+        name = next(iter(option))
+        with pytest.raises(InputError, match=rf"{name}: no trials of user\(s\) Z here \(users present: B, C, D\)"):
+            read_jigsaws(task_folder, **option)
     with pytest.raises(InputError, match="no trial 'Knot_Tying_B009'"):
         read_jigsaws(task_folder, trials="Knot_Tying_B009")
     with pytest.raises(InputError, match="not a user letter"):

@@ -22,6 +22,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from coarm import model as coarm_model
+from coarm.demonstrations import DemonstrationSet
 from coarm.errors import ModelFileError
 from coarm.io import read_npz, write_npz
 from coarm.model import FORMAT_VERSION, Model, Settings, fit, load
@@ -431,3 +432,33 @@ def test_mutated_model_file_loads_and_runs_or_is_refused(data):
     run = model.follower().run(t, states)
     assert len(run.t) == len(t) and np.isfinite(run.poses).all() and np.isfinite(run.scalars).all()
     assert np.isfinite(run.phase).all() and np.isfinite(run.nu).all()
+
+
+def test_duplicated_labels_are_refused(arrays, tmp_path):
+    # the output's demo column names the demonstration: two of one name would be ambiguous
+    header = json.loads(str(arrays["model.header"]))
+    header["labels"] = ["a", "a", "b"]
+    path = _write(tmp_path / "m.npz", _changed(arrays, model__header=np.array(json.dumps(header))))
+    expect_refused(path, "'a' given twice")
+
+
+def test_settings_that_disagree_with_the_database_metric_are_refused(arrays, tmp_path):
+    values = json.loads(str(arrays["model.settings"]))
+    values["database"]["position_weight"] = 5.0
+    path = _write(tmp_path / "m.npz", _changed(arrays, model__settings=np.array(json.dumps(values))))
+    expect_refused(path, "distance weights 1, 0.03", "settings say 5, 0.03")
+
+
+def test_demonstrations_at_different_rates_are_refused():
+    from coarm import InputError
+    from coarm.demonstrations import Demonstration
+
+    demos = synthetic_set((40, 44))
+    slow = demos[1]
+    t = slow.t[0] + 5.0 * (slow.t - slow.t[0])  # the same samples, five times as far apart
+    mixed = DemonstrationSet([demos[0], Demonstration("slow", t, slow.arms)], demos.task)
+    with pytest.raises(InputError, match=r"different rates: 'slow' every 50 ms, 'demo-0' every 10 ms"):
+        fit(mixed)
+    # within the allowed spread (irregular or slightly different rates) it fits
+    t = slow.t[0] + 1.4 * (slow.t - slow.t[0])
+    fit(DemonstrationSet([demos[0], Demonstration("slow", t, slow.arms)], demos.task))

@@ -54,7 +54,8 @@ class SettingsBase:
                 if kind is int and float(value) != int(value):
                     raise SettingsError(f"setting {f.name} must be a whole number, got {value!r}")
                 value = kind(value)
-                if math.isnan(value) or (kind is float and math.isinf(value) and meta.get("high") is not None):
+                # every setting is a physical quantity: inf would turn into nan downstream (inf - inf, 0 * inf)
+                if not math.isfinite(value):
                     raise SettingsError(f"setting {f.name} must be a finite number, got {value!r}")
                 low, high = meta.get("low"), meta.get("high")
                 if low is not None and (value < low or (meta.get("low_open") and value == low)):

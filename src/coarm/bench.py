@@ -1796,10 +1796,10 @@ def plot_latencies(directory, samples, soak=None):
     """
     from pathlib import Path
 
+    from .io import output_folder
     from .plots import plot_latency
 
-    folder = Path(directory)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = Path(output_folder(directory))
     seconds = {k: np.asarray(v, dtype=float) * 1e-9 for k, v in samples.items() if len(v)}
     figures = [
         ("latency-tick.png", {k: v for k, v in seconds.items() if k.startswith("tick")}, 150.0,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 
 from . import __version__
@@ -79,6 +80,7 @@ def _boolean(text):
 
 def _settings_from(args, base=None):
     """The settings with every option the user gave applied."""
+    from .errors import SettingsError
     from .model import Settings
 
     changes = {}
@@ -87,7 +89,18 @@ def _settings_from(args, base=None):
             _, section, name = key.split("__", 2)
             changes[f"{section}__{name}"] = value
     base = Settings() if base is None else base
-    return base.replace(**changes) if changes else base
+    if not changes:
+        return base
+    try:
+        return base.replace(**changes)
+    except SettingsError as e:
+        # name the option the user typed, not the field behind it
+        text = str(e)
+        flags = _setting_flags(_settings_sections())
+        for key in changes:
+            section, name = key.split("__", 1)
+            text = re.sub(rf"\bsetting {name}\b", f"{flags[(section, name)]}", text, count=1)
+        raise SettingsError(text) from None
 
 
 def _say(command, text):
@@ -118,6 +131,9 @@ def _task_from(args, default=None):
 
     if args.leader is None and args.follower is None:
         return default
+    for flag, value in (("--leader", args.leader), ("--follower", args.follower)):
+        if value is not None and not any(v.strip() for v in value.split(",")):
+            raise CoarmError(f"{flag}: no arm named (give comma-separated arm names, e.g. {flag} psm_right)")
     base = default if default is not None else Task()
     return Task(args.leader or base.leaders, args.follower or base.followers)
 
@@ -134,9 +150,11 @@ def _read_demos(args):
 def _fit_run(args):
     import time
 
+    from .io import check_output
     from .model import fit
 
     settings = _settings_from(args)
+    check_output(args.output, inputs=[args.demos])
     start = time.perf_counter()
     demos = _read_demos(args)
     _say("fit", f"{len(demos)} demonstrations, {demos.n_samples} samples ({time.perf_counter() - start:.1f} s)")
@@ -172,11 +190,12 @@ def _follow_run(args):
 
     from .compiled import without_blas_probe
     from .follower import FOLLOWER_STATUS
-    from .io import follower_output_columns, read_leader_stream, write_follower_output_csv
+    from .io import check_output, follower_output_columns, read_leader_stream, write_follower_output_csv
     from .model import load
 
     model = load(args.model)
     settings = _settings_from(args, model.settings)
+    check_output(args.output, inputs=[args.model, args.leader], folder=not str(args.output).lower().endswith(".csv"))
     stream = read_leader_stream(args.leader, model.task.leaders, format=args.format, topics=args.topics)
     # in its own process the command may skip numba's BLAS probe (its kernels use none): a tenth of
     # the time of a short stream
@@ -214,7 +233,11 @@ def _follow_run(args):
     if run.backward_ticks:
         notes.append(f"{run.backward_ticks} ticks ignored: time did not increase")
     if run.guarded_ticks:
-        notes.append(f"{run.guarded_ticks} commands limited by the velocity guard (is the model damaged?)")
+        fs = settings.follower
+        notes.append(
+            f"{run.guarded_ticks} commands limited to --max-linear-velocity {fs.max_linear_velocity:g} m/s, "
+            f"--max-angular-velocity {fs.max_angular_velocity:g} rad/s (the demonstrated follower moves faster?)"
+        )
     if missing:
         notes.append(f"{missing} missing leader samples")
     holding = {name: n for name, n in held.items() if name.startswith("holding") and n}
@@ -273,8 +296,14 @@ def _write_json(path, document):
 
 def _evaluate_run(args):
     from . import evaluation
+    from .io import check_output
 
-    # Read the real recordings first: bad input should fail in a second, not after the built-in suite.
+    # Check the outputs and read the real recordings first: bad input should fail in a second,
+    # not after the built-in suite.
+    if args.json:
+        check_output(args.json, inputs=[p for p in (args.jigsaws, args.peeling) if p])
+    if args.plots:
+        check_output(args.plots, folder=True)
     real = {}
     if args.jigsaws:
         real["jigsaws"] = evaluation.read_jigsaws_task(args.jigsaws)
@@ -303,8 +332,9 @@ def _evaluate_run(args):
         import os
 
         from . import plots
+        from .io import output_folder
 
-        os.makedirs(args.plots, exist_ok=True)
+        output_folder(args.plots)
         plots.plot_metrics(report["suite"], os.path.join(args.plots, "metrics.png"))
         _say("evaluate", f"figures in {args.plots}")
     if args.json:
@@ -330,7 +360,9 @@ def _demo_args(p):
 
 def _demo_run(args):
     from .demo import run_demo
+    from .io import check_output
 
+    check_output(args.output, folder=True)
     run_demo(args.output, seed=args.seed, progress=lambda text: _say("demo", text))
     return 0
 
@@ -378,10 +410,14 @@ def _bench_run(args):
     import json
 
     from . import bench
-    from .io import atomic_open
+    from .io import atomic_open, check_output
 
     if args.soak and args.soak_ticks < 10:
         raise CoarmError(f"--soak-ticks must be at least 10, got {args.soak_ticks}")
+    if args.json:
+        check_output(args.json)
+    if args.plots:
+        check_output(args.plots, folder=True)
     samples, soak_samples = {}, {}
     say = lambda text: _say("bench", text)  # noqa: E731
     if args.soak:

@@ -847,7 +847,10 @@ def _validate_arrays(arrays):
         _fail(f"array {PREFIX}sample_original is not a permutation of 0..{m - 1}")
     demo = a["sample_demo"]
     if demo.min() < 0 or demo.max() >= m:
-        _fail(f"array {PREFIX}sample_demo holds a demonstration index outside 0..{m - 1}")
+        _fail(
+            f"array {PREFIX}sample_demo holds demonstration index {int(demo.min() if demo.min() < 0 else demo.max())}"
+            f", outside 0..{m - 1} (there cannot be more demonstrations than samples)"
+        )
     if not np.all(np.bincount(demo) > 0):
         _fail("some demonstration index between 0 and the largest has no samples")
     if np.any(a["sample_elapsed"] < 0.0):

@@ -119,6 +119,7 @@ def run_demo(directory, seed=0, progress=None):
     from .io import (
         atomic_open,
         follower_output_columns,
+        output_folder,
         write_demonstrations,
         write_follower_output_csv,
         write_leader_stream_csv,
@@ -134,8 +135,7 @@ def run_demo(directory, seed=0, progress=None):
     if not fast:
         say("numba is not installed: the NumPy kernels are several times slower (pip install 'coarm[fast]'); "
             "the ablations run on one execution only")  # fmt: skip
-    os.makedirs(directory, exist_ok=True)
-    out = os.fspath(directory)
+    out = output_folder(directory)
 
     demos = peg_transfer(seed=seed)
     write_demonstrations(os.path.join(out, "demos.csv"), demos)

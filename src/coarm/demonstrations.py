@@ -253,7 +253,8 @@ def validate_demonstration(
             f"demo {demo.label!r} has {n} samples, fewer than the {min_samples} needed to fit it",
             file=file,
             line=line,
-            column="demo",
+            # only a CSV has a demo column (a JIGSAWS trial or a bag is one demonstration per file)
+            column="demo" if str(file or "").lower().endswith(".csv") else None,
         )
     names = list(demo.arms) if arm_names is None else list(arm_names)
     arms = {}

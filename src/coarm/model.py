@@ -148,6 +148,15 @@ class Model:
         n = len(self.labels)
         if db.n_demos != n or dm.n_demos != n:
             raise ModelFileError(f"the database has {db.n_demos} demos and the DMPs {dm.n_demos}, the labels {n}")
+        if len(set(self.labels)) != n:
+            twice = sorted({x for x in self.labels if self.labels.count(x) > 1})
+            raise ModelFileError(f"demonstration label(s) {', '.join(map(repr, twice))} given twice")
+        dbs = self.settings.database
+        if not np.array_equal(db.metric, [dbs.position_weight, dbs.orientation_weight]):
+            raise ModelFileError(
+                f"the database was built with distance weights {db.metric[0]:g}, {db.metric[1]:g} m/rad, the settings"
+                f" say {dbs.position_weight:g}, {dbs.orientation_weight:g}"
+            )
         if db.n_arms != len(self.task.leaders):
             raise ModelFileError(f"the database holds {db.n_arms} leader arms, the task names {len(self.task.leaders)}")
         if tuple(dm.arms) != tuple(self.task.followers):
@@ -332,6 +341,23 @@ class Model:
         return "\n".join(lines)
 
 
+#: Largest ratio between two demonstrations' median sample periods that :func:`fit` takes.
+RATE_SPREAD = 1.5
+
+
+def _check_common_rate(demos):
+    periods = np.array([np.median(np.diff(d.t)) for d in demos])
+    slow, fast = int(np.argmax(periods)), int(np.argmin(periods))
+    if periods[slow] > RATE_SPREAD * periods[fast]:
+        from .errors import InputError
+
+        raise InputError(
+            f"demonstrations sampled at different rates: {demos[slow].label!r} every {periods[slow] * 1000:.3g} ms, "
+            f"{demos[fast].label!r} every {periods[fast] * 1000:.3g} ms; resample them to one rate "
+            "(the database compares windows sample by sample at one sample period)"
+        )
+
+
 def fit(demos, settings=None):
     """Learn a model from demonstrations: the leader database and the follower DMPs.
 
@@ -343,8 +369,16 @@ def fit(demos, settings=None):
     Returns
     -------
     Model
+
+    Raises
+    ------
+    InputError
+        The demonstrations are sampled at rates more than :data:`RATE_SPREAD`
+        times apart: the recognizer compares the leader with the demonstrations
+        sample by sample at one sample period, so they must share one.
     """
     settings = Settings() if settings is None else settings
+    _check_common_rate(demos)
     database = database_from_demonstrations(demos, settings.database)
     dmps = fit_follower_dmps(demos, settings.dmp)
     return Model(demos.task, demos.labels, demos.sample_period, database, dmps, settings)

@@ -1336,17 +1336,16 @@ def write_scenario(directory, name="peg-transfer", seed=0, rate=125.0, control_r
     dict of str to str
         What was written: ``{"demos": path, NAME: leader path, ...}``.
     """
-    from .io import atomic_open, write_demonstrations, write_leader_stream_csv
+    from .io import atomic_open, check_output, output_folder, write_demonstrations, write_leader_stream_csv
 
     if name not in SCENARIOS:
         raise InputError(f"unknown scenario {name!r}; known: {', '.join(sorted(SCENARIOS))}")
     directory = os.fspath(directory)
-    if os.path.exists(directory) and not os.path.isdir(directory):
-        raise InputError("exists and is not a folder", file=directory)
+    check_output(directory, folder=True)
     say = progress or (lambda line: None)
     demos = SCENARIOS[name](seed=seed, rate=rate)
     executions = standard_executions(demos, seed=seed, rate=control_rate)
-    os.makedirs(directory, exist_ok=True)
+    output_folder(directory)
     written = {"demos": os.path.join(directory, "demos.csv")}
     write_demonstrations(written["demos"], demos)
     say(f"{name}: {len(demos)} demonstrations, {demos.n_samples} samples -> {written['demos']}")

@@ -11,7 +11,7 @@ import os
 
 from ..errors import InputError
 from . import jigsaws, peeling, rosbag2
-from .atomic import atomic_open, atomic_path
+from .atomic import atomic_open, atomic_path, check_output, output_folder
 from .csvfiles import (
     LeaderStream,
     follower_output_columns,
@@ -145,6 +145,8 @@ def read_leader_stream(path, leaders=("leader",), format="auto", **options):
     -------
     LeaderStream
     """
+    if format == "auto" and os.path.isdir(path) and not rosbag2.looks_like_rosbag2(path):
+        raise InputError("is a folder, not a rosbag2 bag: a leader stream is a CSV file or a bag", file=os.fspath(path))
     fmt = detect_format(path) if format == "auto" else format
     if fmt not in LEADER_STREAM_READERS:
         raise InputError(
@@ -160,6 +162,8 @@ __all__ = [
     "LeaderStream",
     "atomic_open",
     "atomic_path",
+    "check_output",
+    "output_folder",
     "detect_format",
     "follower_output_columns",
     "read_demonstrations",

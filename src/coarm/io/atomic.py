@@ -9,9 +9,66 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import tempfile
 
 from ..errors import InputError
+
+
+def check_output(path, inputs=(), folder=False):
+    """Refuse an output path that cannot or must not be written, before any work is done.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Where a command will write.
+    inputs : sequence of str or os.PathLike
+        The command's input files: writing onto one of them would destroy it.
+    folder : bool
+        The output is a folder (created with its parents if missing, :func:`output_folder`)
+        instead of a file.
+
+    Raises
+    ------
+    InputError
+        The parent folder of a file does not exist; the path is a folder (for a
+        file) or something else than a folder (for a folder); it exists but is not a regular file (a device, a
+        FIFO, a socket: renaming onto it would replace it); or it is one of the
+        inputs.
+    """
+    path = os.fspath(path)
+    if folder:
+        if os.path.exists(path) and not os.path.isdir(path):
+            raise InputError("cannot write: exists and is not a folder", file=path)
+        return
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        raise InputError(f"cannot write: folder {parent} does not exist", file=path)
+    if os.path.isdir(path):
+        raise InputError("cannot write: is a folder", file=path)
+    if os.path.exists(path) and not stat.S_ISREG(os.stat(path).st_mode):
+        raise InputError("cannot write: exists and is not a regular file (a device, a pipe?)", file=path)
+    for source in inputs:
+        with contextlib.suppress(OSError):
+            if os.path.samefile(path, source):
+                raise InputError("cannot write: this is an input of the command", file=path)
+
+
+def output_folder(path):
+    """Create the output folder ``path`` (and its parents) if missing; :class:`InputError` if it cannot be.
+
+    Returns
+    -------
+    str
+        ``path``.
+    """
+    path = os.fspath(path)
+    check_output(path, folder=True)
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"cannot create the folder: {e.strerror or e}", file=path) from None
+    return path
 
 
 @contextlib.contextmanager
@@ -34,15 +91,12 @@ def atomic_path(path):
     Raises
     ------
     InputError
-        The folder does not exist, the destination is a folder, or the file
-        system refuses (full disk, no permission): naming ``path``.
+        :func:`check_output` refuses ``path``, or the file system refuses
+        (full disk, no permission): naming ``path``.
     """
     path = os.fspath(path)
+    check_output(path)
     folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise InputError(f"cannot write: folder {folder} does not exist", file=path)
-    if os.path.isdir(path):
-        raise InputError("cannot write: is a folder", file=path)
     base = os.path.basename(path)
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{base}.", suffix=".part", dir=folder)

@@ -214,11 +214,11 @@ def _arms_in_header(header):
     return arms
 
 
-def _require_arm(path, header_line, arms, name):
+def _require_arm(path, header_line, arms, name, hint="name the arms with --leader/--follower"):
     if name not in arms:
         present = ", ".join(sorted(arms)) or "none"
         raise InputError(
-            f"no columns for arm {name!r} (arms in the file: {present}); name the arms with --leader/--follower",
+            f"no columns for arm {name!r} (arms in the file: {present}); {hint}",
             file=path,
             line=header_line,
             column=f"{name}.x",
@@ -416,7 +416,7 @@ def read_leader_stream_csv(path, leaders=("leader",), unit_tolerance=UNIT_TOLERA
         )
     blocks = []
     for name in leaders:
-        _require_arm(path, header_line, arms, name)
+        _require_arm(path, header_line, arms, name, hint=f"the model's leader arm(s): {', '.join(leaders)}")
         blocks += [
             _numbers(path, rows, lines, arms[name][c], f"{name}.{c}", missing_ok=True)[:, None] for c in POSE_CHANNELS
         ]

@@ -384,6 +384,22 @@ def _select(files, users, exclude_users, trials):
                 f"no trial {missing[0]!r} here (trials present: {_stem(os.path.basename(files[0]))}, ...)",
                 file=os.path.dirname(files[0]) or ".",
             )
+    if include is not None or exclude is not None:
+        present = set()
+        for f in files:
+            try:
+                present.add(jigsaws_user(_stem(os.path.basename(f))))
+            except InputError as e:
+                raise e.located(file=f) from None
+        for name, given in (("users", include), ("exclude_users", exclude)):
+            unknown = sorted((given or set()) - present)
+            if unknown:
+                # a mistyped letter would otherwise silently select or exclude nothing
+                raise InputError(
+                    f"{name}: no trials of user(s) {', '.join(unknown)} here"
+                    f" (users present: {', '.join(sorted(present))})",
+                    file=os.path.dirname(files[0]) or ".",
+                )
     chosen = []
     for f in files:
         label = _stem(os.path.basename(f))
