@@ -242,6 +242,10 @@ class FollowRun:
         Wall-clock time each :meth:`Follower.step_into` took.
     backward_ticks : int
         Ticks ignored because their time stamp did not increase.
+    gap_ticks : int
+        Ticks that came after a gap without ticks longer than the recognizer's
+        ``max_gap``: the follower started again from rest at each (a stream
+        whose every tick interval is that long cannot be followed).
     guarded_ticks : int
         Ticks where the last-line velocity guard had to limit the command
         (zero for a sound model; see :meth:`Follower._guard`).
@@ -266,6 +270,7 @@ class FollowRun:
     recognized_demo: np.ndarray
     tick_seconds: np.ndarray
     backward_ticks: int
+    gap_ticks: int
     guarded_ticks: int
     labels: tuple
 
@@ -294,7 +299,10 @@ class Follower:
     construction) and never does I/O. Call it at the control rate with the
     leader's pose; time stamps need not be uniform. A tick whose time does not
     increase is ignored (the previous command is repeated) and counted in
-    :attr:`backward_ticks`.
+    :attr:`backward_ticks`. Any tick interval up to the recognizer's ``max_gap``
+    (0.25 s: streams at 4 Hz and faster) is followed as one step at the stream's
+    own time stamps; after a longer interval without ticks the follower starts
+    again from rest where it stood, counted in :attr:`gap_ticks`.
     """
 
     def __init__(self, model, settings=None, recognition=None):
@@ -303,6 +311,9 @@ class Follower:
         self.recognizer = Recognizer(
             model.database, model.sample_period, model.settings.recognition if recognition is None else recognition
         )
+        #: Longest tick interval followed as one step (the recognizer's ``max_gap``); after a longer one
+        #: the follower starts again from rest.
+        self._max_gap = self.recognizer.settings.max_gap
         self.dmp = DMPIntegrator(model.dmps, model.settings.dmp)
         dm = model.dmps
         self.n_followers = dm.n_arms
@@ -350,6 +361,7 @@ class Follower:
         self._leader_phase = 0.0
         self._last_step = [0.0, 0.0, 0.0]
         self.backward_ticks = 0
+        self.gap_ticks = 0
         self.guarded_ticks = 0
         if hasattr(self, "_offset"):
             for value in self._offset.values():
@@ -390,14 +402,15 @@ class Follower:
         if not t > self._t:
             self.backward_ticks += self._t > -math.inf
             return
-        s = self.settings
         dt = t - self._t if self._t > -math.inf else 0.0
-        if dt > s.missing_timeout:
-            # no tick at all for longer than a missing sample is bridged: the follower has stood at its
-            # last command all along, so it starts again from rest instead of covering the gap in one step
+        if dt > self._max_gap:
+            # no tick at all for longer than the recognizer bridges (its window restarts too): the follower
+            # has stood at its last command all along, so it starts again from rest instead of covering the
+            # gap in one step. Shorter tick intervals are a slow stream, followed at its own time stamps.
             self._rate = 0.0
             self._nu = NU_HALTED
             dt = 0.0
+            self.gap_ticks += 1
         self._t = t
         rec = self.recognizer.observe(t, leader_state)
         if self.recognizer.observations.last_time == t:
@@ -723,7 +736,12 @@ class Follower:
             if progress is not None and (i + 1) % 5000 == 0:
                 progress(i + 1, k)
         return FollowRun(
-            t=t, backward_ticks=self.backward_ticks, guarded_ticks=self.guarded_ticks, labels=self.labels, **out
+            t=t,
+            backward_ticks=self.backward_ticks,
+            gap_ticks=self.gap_ticks,
+            guarded_ticks=self.guarded_ticks,
+            labels=self.labels,
+            **out,
         )
 
 

@@ -413,6 +413,12 @@ class BlendFollower(Follower):
             self.backward_ticks += self._t > -math.inf
             return
         dt = t - self._t if self._t > -math.inf else 0.0
+        if dt > self._max_gap:  # after a real gap, from rest where it stood (as Follower.step_into)
+            self._rates[:] = 0.0
+            self._rate = 0.0
+            self._nu = NU_HALTED
+            dt = 0.0
+            self.gap_ticks += 1
         self._t = t
         rec = self.recognizer.observe(t, leader_state)
         obs = self.recognizer.observations
