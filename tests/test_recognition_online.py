@@ -216,6 +216,46 @@ def test_tempo_keeps_its_rate_until_it_has_enough_measurements():
     assert tempo.rate == pytest.approx(2.0)
 
 
+@settings(max_examples=40)
+@given(seed=st.integers(0, 2**32 - 1), size=st.integers(8, 20), n=st.integers(1, 120))
+def test_tempo_fits_at_most_its_span_of_motion(seed, size, n):
+    # a slow stream makes one measurement per tick, each standing for the tick's duration: the fit
+    # holds the latest measurements whose durations add up to at most the span (at least 8)
+    rng = np.random.default_rng(seed)
+    duration = rng.uniform(2e-3, 0.15, n)
+    wall = 100.0 + np.cumsum(duration)
+    demo = 5.0 + np.cumsum(rng.uniform(0.0, 2.0, n) * duration) + rng.normal(0.0, 0.01, n)
+    var = rng.uniform(1e-3, 1.0, n)
+    span = 0.5
+    tempo = TempoRegression(size, span)
+    tempo.reset(0.7)
+    want = 0.7
+    for i in range(n):
+        tempo.update(wall[i], demo[i], var[i], 4.0, duration[i])
+        lo = max(0, i + 1 - size)
+        while i + 1 - lo > 8 and duration[lo : i + 1].sum() > span * (1 + 1e-12):
+            lo += 1
+        if i + 1 >= 8:
+            fitted = np.polyfit(wall[lo : i + 1], demo[lo : i + 1], 1, w=1.0 / np.sqrt(var[lo : i + 1]))[0]
+            want = min(max(fitted, 0.0), 4.0)
+        assert tempo.rate == pytest.approx(want, rel=1e-6, abs=1e-6), (i, lo)
+
+
+def test_tempo_after_a_pause_at_a_low_rate_is_the_motion_s():
+    # 10 Hz: 3 s of pause (demonstration time stands) then 1 s at 0.5x; a fit over a count of 62
+    # measurements (0.5 s at the database's 125 Hz) would still see mostly the pause
+    wall = np.arange(40) * 0.1
+    demo = np.where(wall < 3.0, 2.0, 2.0 + 0.5 * (wall - 3.0))
+    rates = []
+    for span in (math.inf, 0.5):
+        tempo = TempoRegression(62, span)
+        for w, d in zip(wall, demo):
+            tempo.update(w, d, 1e-4, 4.0, 0.1)
+        rates.append(tempo.rate)
+    assert rates[0] < 0.3
+    assert rates[1] == pytest.approx(0.5, rel=1e-9)
+
+
 # --------------------------------------------------------------------------------------
 # the tracks: compiled kernel against the NumPy reference
 

@@ -1230,7 +1230,11 @@ class TempoRegression:
     """The operator's rate as the weighted least-squares slope of demonstration time over wall time.
 
     Keeps the last ``size`` measurements ``(wall time, demonstration time,
-    variance)``; a jump or switch starts afresh. Measurements come only where the
+    variance)``, and of those no more than ``span`` seconds of motion (each
+    measurement stands for the ``duration`` of the update that made it; at least
+    8 measurements stay): at the database's rate the two agree, and a slow leader
+    stream, one update per tick, is fitted over the same time, not over ``size``
+    of its ticks. A jump or switch starts afresh. Measurements come only where the
     leader's pose times the demonstration well, so in a dwell the slope from the
     last motion carries through unchanged. Running sums make an update O(1);
     they are recomputed exactly once per ``size`` updates so rounding cannot build up.
@@ -1238,16 +1242,20 @@ class TempoRegression:
     Parameters
     ----------
     size : int
-        Measurements in the fit (at least 8 are needed for a slope).
+        Most measurements in the fit (at least 8 are needed for a slope).
+    span : float, optional
+        Most seconds of motion in the fit (default: no limit but ``size``).
     """
 
-    __slots__ = ("size", "_x", "_y", "_w", "_n", "_head", "_sums", "_since", "_x0", "rate")
+    __slots__ = ("size", "span", "_x", "_y", "_w", "_d", "_n", "_head", "_sums", "_since", "_x0", "_covered", "rate")
 
-    def __init__(self, size):
+    def __init__(self, size, span=math.inf):
         self.size = max(int(size), 8)
+        self.span = float(span)
         self._x = np.zeros(self.size)
         self._y = np.zeros(self.size)
         self._w = np.zeros(self.size)
+        self._d = np.zeros(self.size)
         self.reset(0.0)
 
     def reset(self, rate):
@@ -1262,29 +1270,33 @@ class TempoRegression:
         self._since = 0
         self._sums = [0.0, 0.0, 0.0, 0.0, 0.0]  # w, w x, w y, w x x, w x y (x from _x0)
         self._x0 = None
+        self._covered = 0.0  # seconds of motion the measurements in the fit stand for
 
-    def update(self, wall, demo, variance, max_rate):
-        """Add a measurement (seconds, demonstration seconds, s^2) and refit the slope in ``[0, max_rate]``."""
+    def update(self, wall, demo, variance, max_rate, duration=0.0):
+        """Add a measurement (seconds, demonstration seconds, s^2) and refit the slope in ``[0, max_rate]``.
+
+        ``duration`` is the wall time the measurement stands for (the update's time step), seconds.
+        """
         if self._x0 is None:
             self._x0 = wall
         x, y, w = wall - self._x0, demo, 1.0 / variance
         sums = self._sums
         i = self._head
         if self._n == self.size:  # the oldest measurement leaves the fit
-            ox, oy, ow = self._x[i], self._y[i], self._w[i]
-            sums[0] -= ow
-            sums[1] -= ow * ox
-            sums[2] -= ow * oy
-            sums[3] -= ow * ox * ox
-            sums[4] -= ow * ox * oy
-        self._x[i], self._y[i], self._w[i] = x, y, w
+            self._drop(i)
+            self._n -= 1
+        self._x[i], self._y[i], self._w[i], self._d[i] = x, y, w, duration
         sums[0] += w
         sums[1] += w * x
         sums[2] += w * y
         sums[3] += w * x * x
         sums[4] += w * x * y
+        self._covered += duration
         self._head = (i + 1) % self.size
-        self._n = min(self._n + 1, self.size)
+        self._n += 1
+        while self._n > 8 and self._covered > self.span:  # more motion than the span: the oldest leave too
+            self._drop((self._head - self._n) % self.size)
+            self._n -= 1
         self._since += 1
         if self._since >= self.size:
             self._resum()
@@ -1296,10 +1308,27 @@ class TempoRegression:
             return
         self.rate = min(max((sw * sxy - sx * sy) / denominator, 0.0), max_rate)
 
+    def _drop(self, i):
+        """Take measurement ``i`` out of the running sums."""
+        sums = self._sums
+        ox, oy, ow = self._x[i], self._y[i], self._w[i]
+        sums[0] -= ow
+        sums[1] -= ow * ox
+        sums[2] -= ow * oy
+        sums[3] -= ow * ox * ox
+        sums[4] -= ow * ox * oy
+        self._covered -= self._d[i]
+
     def _resum(self):
-        n = self._n
-        x, y, w = self._x[:n], self._y[:n], self._w[:n]
+        n, size = self._n, self.size
+        lo = (self._head - n) % size
+        if lo + n <= size:
+            keep = slice(lo, lo + n)
+        else:  # the measurements wrap around the ring: both pieces, in storage order
+            keep = np.r_[0 : lo + n - size, lo:size]
+        x, y, w = self._x[keep], self._y[keep], self._w[keep]
         self._sums = [float(w.sum()), float(w @ x), float(w @ y), float(w @ (x * x)), float(w @ (x * y))]
+        self._covered = float(self._d[keep].sum())
         self._since = 0
 
 
@@ -1440,7 +1469,7 @@ class Recognizer:
         self._scratch = (np.zeros(n), np.zeros(n), np.zeros(n), self._run_dist)
         self._run_speed = runs["speed"]
         self._run_lo, self._run_hi = runs["lo"], runs["hi"]
-        self._tempo = TempoRegression(max(int(round(s.tempo_window / self.period)), 8))
+        self._tempo = TempoRegression(max(int(round(s.tempo_window / self.period)), 8), s.tempo_window)
         self._args = (
             runs["node_start"], runs["node_stop"], runs["state"], runs["demo"], runs["lo"], runs["hi"], runs["speed"],
         )  # fmt: skip
@@ -1548,7 +1577,7 @@ class Recognizer:
         elif self._var[best] < math.inf:
             # what the leader's pose says about the time, whatever the prior: precise where the
             # demonstrated leader moves, nothing inside a dwell (whose samples all look alike)
-            self._tempo.update(self._clock, self._time[best], self._var[best], s.max_rate)
+            self._tempo.update(self._clock, self._time[best], self._var[best], s.max_rate, dt)
         self._rate = self._tempo.rate
         self._demo = best
         tau = float(self.durations[best])
