@@ -10,6 +10,7 @@ the real entry point.
 
 import csv
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -107,6 +108,29 @@ def test_fit_follow_inspect_end_to_end_in_a_subprocess(files, tmp_path):
     assert cli.main(["follow", str(model), str(leader), "-o", str(again)]) == 0
     assert again.read_bytes() == out.read_bytes()
     assert model.read_bytes() == files[1].read_bytes()
+
+
+def test_follow_says_when_a_stream_is_too_slow_to_follow(files, tmp_path, capsys):
+    _, model, leader = files
+    stream = read_leader_stream(leader)
+    slow = tmp_path / "slow.csv"
+    # 10 Hz is followed without a word; 2 Hz (a tick every 0.5 s) and t in milliseconds cannot be
+    for name, t, states, median in (
+        ("10hz", stream.t[::50], stream.states[::50], None),
+        ("2hz", stream.t[::250], stream.states[::250], "0.5 s"),
+        ("ms", stream.t * 1000.0, stream.states, "2 s"),
+    ):
+        write_leader_stream_csv(slow, t, states)
+        status, _, err = main(capsys, "follow", model, slow, "-o", tmp_path / f"{name}.csv")
+        assert status == 0 and len(err) == 1, err
+        assert re.search(r"\(\d[\d.]*(e\+\d+)?x real time\)", err[0]), err  # %g-like, never a long integer
+        if median is None:
+            assert "cannot be followed" not in err[0] and "gap" not in err[0], err
+        else:
+            assert f"cannot be followed: its median tick interval is {median}" in err[0], err
+            assert f"{len(t) - 1} of {len(t)} ticks restarted the follower from rest" in err[0], err
+    header, rows = read_table(tmp_path / "10hz.csv")
+    assert float(rows[-1][header.index("phase")]) > 0.8
 
 
 _BLAS_CHECK = """

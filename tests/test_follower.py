@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 
 from coarm import cli
 from coarm.compiled import HAVE_NUMBA
-from coarm.evaluation import distinct_mask
+from coarm.evaluation import distinct_mask, score_run
 from coarm.follower import (
     FOLLOWER_STATUS,
     FOLLOWING,
@@ -265,6 +265,7 @@ def test_dropped_ticks(follower, steady, clean):
     keep[-1] = True
     run = follower.run(t[keep], states[keep])
     check_output(run, t[keep])
+    assert run.gap_ticks == 1  # the half second; the others are shorter than max_gap
     # short gaps are bridged: the same motion as with every tick
     ref = clean.states[keep, :3]
     before = t[keep] < FAULT
@@ -335,6 +336,96 @@ def test_quaternion_sign_flips_change_nothing(follower, steady, clean):
     for name in ("poses", "scalars", "phase", "leader_phase", "nu"):
         assert np.allclose(getattr(run, name), getattr(clean, name), rtol=0, atol=1e-9), name
     assert np.array_equal(run.status, clean.status) and np.array_equal(run.demo, clean.demo)
+
+
+# --------------------------------------------------------------------------------------
+# slow streams: any tick interval up to the recognizer's max_gap is followed
+
+
+@pytest.fixture(scope="module")
+def slow_streams(peg):
+    """Whole steady and slow-pauses executions at a 10 Hz control rate, with their ground truth."""
+    demos, _ = peg
+    out = standard_executions(demos, seed=0, rate=10.0)
+    return {name: out[name] for name in ("steady", "slow-pauses")}
+
+
+@pytest.mark.parametrize("name", ["steady", "slow-pauses"])
+def test_a_10_hz_stream_is_followed_to_the_end(follower, peg, slow_streams, name):
+    # every tick interval (0.1 s) is longer than missing_timeout (0.05 s): it is no missing sample
+    demos, _ = peg
+    e = slow_streams[name]
+    run = follower.run(e.t, e.states)
+    check_output(run, e.t)
+    assert run.gap_ticks == 0 and run.guarded_ticks == 0
+    assert not np.any(run.status == HOLDING_MISSING)
+    assert run.phase[-1] >= 0.98 and abs(run.phase[-1] - e.phase[-1]) <= 0.02
+    # in step with the ground truth, and never far ahead of the operator (measured: p95 3.9 / 1.7 mm)
+    metrics = score_run(demos, e, run)
+    assert metrics["position_error_mm"]["p95"] <= 8.0, metrics["position_error_mm"]
+    assert metrics["position_error_mm"]["max"] <= 15.0, metrics["position_error_mm"]
+    assert metrics["overtake_max"] <= 0.01
+
+
+def test_tick_intervals_up_to_max_gap_are_followed_and_longer_ones_are_gaps(peg, steady):
+    # ticks every 0.2 s (below the 0.25 s max_gap) and every 0.3 s: the same stream, followed or not;
+    # with max_gap 0.5 s the recognizer bridges 0.3 s and so does the follower
+    e, t, states = steady
+    for every, max_gap, followed in ((100, 0.25, True), (150, 0.25, False), (150, 0.5, True)):
+        follower = peg[1].follower(max_gap=max_gap)
+        run = follower.run(t[::every], states[::every])
+        check_output(run, t[::every])
+        if followed:
+            assert run.gap_ticks == 0 and run.phase[-1] >= 0.9 * e.phase[len(t) - 1], (every, max_gap)
+        else:
+            assert run.gap_ticks == len(run.t) - 1 and run.phase[-1] <= 0.01, (every, max_gap)
+
+
+def test_a_gap_of_seconds_in_a_slow_stream_restarts_from_rest(follower, slow_streams):
+    # (at 8 s the leader moves: after a gap inside a dwell the pose cannot time the leader, at any rate)
+    e = slow_streams["steady"]
+    t, states = e.t, e.states
+    lo = 8.0
+    keep = ~((t >= lo) & (t < lo + 2.0))
+    clean = follower.run(t, states)
+    run = follower.run(t[keep], states[keep])
+    check_output(run, t[keep])
+    assert run.gap_ticks == 1
+    before = t[keep] < lo
+    assert np.array_equal(run.states[before], clean.states[keep][before])
+    # the first tick after the gap commands where the follower stood, at rest, and it moves on from there
+    first = int(np.argmax(t[keep] >= lo + 2.0))
+    assert np.linalg.norm(run.states[first, :3] - run.states[first - 1, :3]) <= 1e-9
+    assert run.nu[first] == NU_HALTED and run.rate[first] == 0.0
+    assert run.phase[-1] >= 0.98 and np.max(run.phase - e.phase[keep]) <= 0.02
+
+
+@pytest.fixture(scope="module")
+def steady_50_hz(peg):
+    demos, _ = peg
+    e = simulate_operator(demos, 0, OperatorProfile(), rate=50.0)
+    return e, e.t[e.t < END].copy(), e.states[e.t < END].copy()
+
+
+def test_missing_timeout_zero_holds_on_any_missing_sample_and_only_then(peg, steady_50_hz):
+    e, t, states = steady_50_hz
+    strict = peg[1].follower(missing_timeout=0.0)
+    default = peg[1].follower()
+    # every sample valid: nothing is missing, whatever the tick interval; the same run as by default
+    run = strict.run(t, states)
+    check_output(run, t)
+    ref = default.run(t, states)
+    for name in ("poses", "phase", "nu", "status"):
+        assert np.array_equal(getattr(run, name), getattr(ref, name)), name
+    assert not np.any(run.status == HOLDING_MISSING) and run.phase[-1] >= 0.95 * e.phase[len(t) - 1]
+    # one missing sample: missing_timeout 0 holds at it, the default 50 ms bridges a 20 ms gap in valid samples
+    i = int(np.searchsorted(t, FAULT))
+    bad = states.copy()
+    bad[i] = np.nan
+    held = strict.run(t, bad)
+    check_output(held, t)
+    assert held.status[i] == HOLDING_MISSING and held.status[i + 1] == FOLLOWING
+    assert not np.any(default.run(t, bad).status == HOLDING_MISSING)
 
 
 @pytest.mark.parametrize("fault", ["missing", "teleport", "gap", "jitter"])

@@ -210,9 +210,11 @@ def _follow_run(args):
     span = float(stream.t[-1] - stream.t[0]) if k > 1 else 0.0
     held = {FOLLOWER_STATUS[i]: int(np.sum(run.status == i)) for i in range(len(FOLLOWER_STATUS))}
     missing = int(np.sum(~np.isfinite(stream.states).all(axis=1)))
-    notes = [f"{k} ticks in {elapsed:.2f} s ({span / elapsed if elapsed > 0 else float('inf'):.0f}x real time)"]
+    notes = [f"{k} ticks in {elapsed:.2f} s ({span / elapsed if elapsed > 0 else float('inf'):.3g}x real time)"]
     if run.backward_ticks:
         notes.append(f"{run.backward_ticks} ticks ignored: time did not increase")
+    if run.gap_ticks:
+        notes.append(_gap_note(run.gap_ticks, k, stream.t, follower.recognizer.settings.max_gap))
     if run.guarded_ticks:
         notes.append(f"{run.guarded_ticks} commands limited by the velocity guard (is the model damaged?)")
     if missing:
@@ -222,6 +224,22 @@ def _follow_run(args):
         notes.append("held " + ", ".join(f"{n} ticks {name[8:]}" for name, n in holding.items()))
     _say("follow", f"wrote {args.output}: " + "; ".join(notes))
     return 0
+
+
+def _gap_note(gap_ticks, k, t, max_gap):
+    """What ``coarm follow`` says of ticks that came after more than ``max_gap`` seconds without a tick."""
+    import numpy as np
+
+    steps = np.diff(np.asarray(t, dtype=float))
+    steps = steps[steps > 0.0]
+    median = float(np.median(steps)) if len(steps) else 0.0
+    if median > max_gap:
+        return (
+            f"the stream cannot be followed: its median tick interval is {median:.3g} s, longer than the "
+            f"{max_gap:g} s the recognizer bridges (max_gap), so {gap_ticks} of {k} ticks restarted the follower "
+            f"from rest (a stream needs ticks at least every {max_gap:g} s, time stamps in seconds)"
+        )
+    return f"{gap_ticks} ticks came after a gap longer than {max_gap:g} s: the follower restarted from rest there"
 
 
 COMMANDS["follow"] = ("run the follower controller on a leader stream, tick by tick", _follow_args, _follow_run)
