@@ -427,4 +427,3 @@ def test_empty_arm_names_are_refused(files, tmp_path, capsys):
     demos, _, _ = files
     status, _, err = main(capsys, "fit", demos, "-o", tmp_path / "m.npz", "--leader", "")
     assert "--leader: no arm named" in assert_error(status, err, tmp_path / "m.npz")
-
