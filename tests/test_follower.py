@@ -605,6 +605,28 @@ def test_step_matches_run_row_for_row(peg, steady):
     assert "FollowerCommand(" in repr(cmd)
 
 
+#: Tolerances of a run whose clock starts at an offset: time stamps near 1.7e9 s (a Unix epoch
+#: stamp) resolve only 2.4e-7 s, so the leader's interpolated poses move by ~1e-7 of a tick's motion.
+SHIFT_PHASE_TOLERANCE = 1e-6
+SHIFT_POSE_TOLERANCE = 1e-6  # metres, and quaternion components
+
+
+@settings(max_examples=4, deadline=None)
+@given(offset=st.one_of(st.sampled_from([1000.0, 1.7e9, -1000.0]), st.floats(1.0, 2e9)))
+def test_the_time_origin_changes_nothing(follower, steady, clean, offset):
+    # the same motion stamped from another origin (a ROS bag's epoch time, say) is followed the same way;
+    # the steady stream ticks at 4x the database rate, so ticks fall on grid times: a rounding error
+    # of the shifted stamps must not move a grid sample to the next tick
+    _, t, states = steady
+    run = follower.run(t + offset, states)
+    assert np.array_equal(run.demo, clean.demo) and np.array_equal(run.status, clean.status)
+    assert np.array_equal(run.recognized, clean.recognized)
+    assert np.max(np.abs(run.phase - clean.phase)) <= SHIFT_PHASE_TOLERANCE
+    assert np.max(np.abs(run.leader_phase - clean.leader_phase)) <= SHIFT_PHASE_TOLERANCE
+    assert np.max(np.abs(run.poses - clean.poses)) <= SHIFT_POSE_TOLERANCE
+    assert np.max(np.abs(run.scalars - clean.scalars)) <= SHIFT_POSE_TOLERANCE
+
+
 def test_a_run_starts_from_a_clean_slate(peg, steady, follower, clean):
     # the module's follower has run many streams by now: its run must equal a fresh follower's
     _, t, states = steady

@@ -20,6 +20,7 @@ from coarm.model import fit
 from coarm.recognition import (
     _TIMING_HORIZON,
     _TRACK_KERNEL,
+    GRID_TOLERANCE,
     TRACKING,
     UNKNOWN,
     WAITING,
@@ -103,14 +104,36 @@ def test_window_resamples_like_interpolation(seed, w, n_arms, missing, flips):
             assert new == 0
         if not ow.ready:
             continue
-        assert ow.grid_time <= ow.last_time + 1e-12 and ow.last_time - ow.grid_time < PERIOD + 1e-12
+        assert ow.grid_time <= ow.last_time + GRID_TOLERANCE and ow.last_time - ow.grid_time < PERIOD + 1e-12
         times = ow.grid_time - PERIOD * np.arange(w - 1, -1, -1)
         seen = valid[: i + 1]
-        want = reference_window(t[: i + 1][seen], clean[: i + 1][seen], times, n_arms)
+        # an observation at most GRID_TOLERANCE before a grid time reaches it: the sample takes its pose
+        tv = t[: i + 1][seen]
+        reached = tv[np.minimum(np.searchsorted(tv, times - GRID_TOLERANCE), len(tv) - 1)]
+        want = reference_window(tv, clean[: i + 1][seen], np.minimum(times, reached), n_arms)
         same_rotations(ow.window(), want, n_arms, atol=1e-9)
         assert np.allclose(ow.newest, ow.window()[-1], rtol=0, atol=0)
         checked += 1
     assert checked > 0 and ow.restarts == 0
+
+
+@settings(max_examples=25, deadline=None)
+@given(offset=st.one_of(st.sampled_from([1000.0, 1.7e9]), st.floats(-2e9, 2e9)), ticks=st.sampled_from([1, 2, 4]))
+def test_window_does_not_depend_on_the_time_origin(offset, ticks):
+    # ticks at a multiple of the database rate fall on grid times: shifted by any origin, every grid
+    # sample still appears at the same tick, and the windows agree to the rounding of the stamps
+    rng = np.random.default_rng(7)
+    k = 400
+    t = np.arange(k) * (PERIOD / ticks)
+    _, clean, _, _ = random_stream(rng, k, 1)
+    a = ObservationWindow(3, PERIOD, 7, max_gap=0.25)
+    b = ObservationWindow(3, PERIOD, 7, max_gap=0.25)
+    for i in range(k):
+        assert a.push(float(t[i]), clean[i]) == b.push(float(t[i] + offset), clean[i])
+        if a.ready:
+            # stamps near 2e9 s round to 2.4e-7 s: up to 2.4e-4 of a 2 ms tick's motion (<= 0.05 rad here)
+            assert np.allclose(a.window(), b.window(), rtol=0, atol=2e-5)
+            assert abs((b.grid_time - offset) - a.grid_time) <= 1e-6
 
 
 def test_window_of_a_pause_is_constant():

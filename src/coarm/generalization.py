@@ -419,7 +419,7 @@ class BlendFollower(Follower):
         if obs.last_time == t:
             self._t_valid = t
         if rec.updated:
-            self.aligner.update(obs.newest, obs.grid_time)
+            self.aligner.update(obs.newest, obs.grid_elapsed)
             self._set_targets()
         status = self._safety_status(rec, t)
         if status == FOLLOWING:

@@ -725,6 +725,11 @@ _KERNEL = jit(_search_kernel)
 # ------------------------------------------------------------------------------------------------
 
 
+#: An observation this close before a grid time (seconds) reaches it: above the rounding of
+#: time stamps made relative to a Unix-epoch origin (~2.4e-7 s each), far below any sample period.
+GRID_TOLERANCE = 1e-6
+
+
 class ObservationWindow:
     """The sliding window of the last ``w`` leader observations, resampled to the database's period.
 
@@ -739,6 +744,15 @@ class ObservationWindow:
     the last valid one); after a gap longer than ``max_gap`` the window restarts
     at the new observation instead of inventing a straight-line motion across
     the gap.
+
+    Times are kept relative to the first observation (:attr:`origin`): the grid
+    is built there, so the same motion gives the same window whatever the clock's
+    origin (a Unix time stamp of ~1.7e9 s resolves only ~2.4e-7 s, and an
+    accumulated grid time at that scale would drift by ~1e-7 s per sample). An
+    observation within :data:`GRID_TOLERANCE` of a grid time reaches it: with a
+    control rate that is a multiple of the database rate, observations fall on
+    grid times, and whether one lands a rounding error before or after must not
+    decide the tick at which the grid sample appears.
 
     Parameters
     ----------
@@ -757,6 +771,7 @@ class ObservationWindow:
         self.period = float(period)
         self.state_size = int(state_size)
         self.max_gap = float(max_gap)
+        self._tolerance = min(GRID_TOLERANCE, 1e-3 * self.period)
         self._arms = self.state_size // POSE_SIZE
         self._ring = np.zeros((self.size, self.state_size))
         self._out = np.zeros((self.size, self.state_size))
@@ -768,9 +783,16 @@ class ObservationWindow:
         """Forget every observation."""
         self.count = 0  # grid samples since the last (re)start, saturating at the window size
         self._head = 0
-        self.last_time = -math.inf  # time of the last valid observation
-        self.grid_time = -math.inf  # time of the newest grid sample
+        self.last_time = -math.inf  # time of the last valid observation, as given
+        self.origin = 0.0  # time of the first valid observation: the times below are relative to it
+        self.last_elapsed = -math.inf  # last_time - origin
+        self.grid_elapsed = -math.inf  # time of the newest grid sample - origin
         self.restarts = 0
+
+    @property
+    def grid_time(self):
+        """float: time of the newest grid sample, seconds (``-inf`` before the first observation)."""
+        return self.origin + self.grid_elapsed
 
     @property
     def ready(self):
@@ -812,7 +834,10 @@ class ObservationWindow:
                 return 0
         last, new = self._last, self._new
         new[:] = state
-        if self.last_time == -math.inf or t - self.last_time > self.max_gap:
+        if self.last_time == -math.inf:
+            self.origin = t
+        te = t - self.origin
+        if self.last_time == -math.inf or te - self.last_elapsed > self.max_gap:
             # first observation, or back after a long drop-out: start afresh here
             if self.last_time != -math.inf:
                 self.restarts += 1
@@ -820,22 +845,23 @@ class ObservationWindow:
             self._ring[self._head] = new
             self._advance()
             last[:] = new
-            self.last_time = self.grid_time = t
+            self.last_time = t
+            self.last_elapsed = self.grid_elapsed = te
             return 1
         p = last.tolist()
         for i in range(3, self.state_size, POSE_SIZE):  # q and -q are one rotation: interpolate on the near side
             if n[i] * p[i] + n[i + 1] * p[i + 1] + n[i + 2] * p[i + 2] + n[i + 3] * p[i + 3] < 0.0:
                 n[i], n[i + 1], n[i + 2], n[i + 3] = -n[i], -n[i + 1], -n[i + 2], -n[i + 3]
                 new[i : i + 4] *= -1.0
-        due = int(math.floor((t - self.grid_time) / self.period))
+        due = int(math.floor((te - self.grid_elapsed + self._tolerance) / self.period))
         if due > self.size:  # only the newest w grid samples can matter
-            self.grid_time += (due - self.size) * self.period
+            self.grid_elapsed += (due - self.size) * self.period
             due = self.size
-        span = t - self.last_time
+        span = te - self.last_elapsed
         size = self.state_size
         for _ in range(due):
-            self.grid_time += self.period
-            f = (self.grid_time - self.last_time) / span
+            self.grid_elapsed += self.period
+            f = min((self.grid_elapsed - self.last_elapsed) / span, 1.0)  # at most a tolerance past t
             x = [p[i] + f * (n[i] - p[i]) for i in range(size)]
             for i in range(3, size, POSE_SIZE):
                 norm = math.sqrt(x[i] * x[i] + x[i + 1] * x[i + 1] + x[i + 2] * x[i + 2] + x[i + 3] * x[i + 3])
@@ -844,6 +870,7 @@ class ObservationWindow:
             self._advance()
         last[:] = new
         self.last_time = t
+        self.last_elapsed = te
         return due
 
     def window(self):
@@ -1495,9 +1522,10 @@ class Recognizer:
         r.updated = False
         if new == 0 or not self.observations.ready:
             return r
-        dt = self.observations.grid_time - self._last_grid if self._last_grid > -math.inf else self.period
-        if self._update(self.observations.window(), min(dt, self.settings.max_gap), dt):
-            self._last_grid = self.observations.grid_time
+        obs = self.observations
+        dt = obs.grid_elapsed - self._last_grid if self._last_grid > -math.inf else self.period
+        if self._update(obs.window(), min(dt, self.settings.max_gap), dt):
+            self._last_grid = obs.grid_elapsed
         return r
 
     def _update(self, window, dt, elapsed):
