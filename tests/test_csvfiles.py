@@ -71,3 +71,31 @@ def test_other_arm_names(tmp_path):
         read_demonstrations(path)
     back = read_demonstrations(path, task=Task("psm_right", "psm_left"))
     assert back.task.leaders == ("psm_right",)
+
+
+def test_epoch_time_stamps_give_the_same_model(tmp_path):
+    # Unix-epoch stamps (1.7e9 s) parsed as floats would round every step by up to 2.4e-7 s; read
+    # exactly relative to the first stamp they give the model of the same file stamped from zero
+    from decimal import Decimal
+
+    from coarm.model import fit
+    from coarm.scenarios import peg_transfer
+
+    plain = tmp_path / "plain.csv"
+    write_demonstrations(plain, peg_transfer(seed=0))
+    lines = plain.read_text().splitlines()
+    col = lines[0].split(",").index("t")
+    shifted = [lines[0]]
+    for line in lines[1:]:
+        cells = line.split(",")
+        cells[col] = str(Decimal(cells[col]) + Decimal("1700000000.123"))
+        shifted.append(",".join(cells))
+    epoch = tmp_path / "epoch.csv"
+    epoch.write_text("\n".join(shifted) + "\n")
+    a, b = read_demonstrations(plain), read_demonstrations(epoch)
+    assert float(b[0].t[0]) == 0.0 and np.array_equal(b[0].elapsed, a[0].elapsed)
+    ma, mb = fit(a).to_arrays(), fit(b).to_arrays()
+    assert ma.keys() == mb.keys()
+    for key in ma:
+        if ma[key].dtype.kind == "f":
+            assert np.array_equal(ma[key], mb[key]), key

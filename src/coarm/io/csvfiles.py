@@ -26,6 +26,7 @@ import csv
 import io
 import os
 from dataclasses import dataclass
+from decimal import Decimal, InvalidOperation
 
 import numpy as np
 
@@ -251,6 +252,31 @@ def _numbers(path, rows, lines, col_index, col_name, missing_ok=False):
     return values
 
 
+#: Time stamps beyond this many seconds (11.6 days) are a clock's epoch, not a recording's elapsed time.
+EPOCH_TIME = 1e6
+
+
+def _demo_times(path, rows, lines, col_index):
+    """The ``t`` column; stamps at a clock's epoch (e.g. Unix seconds) made exact relative to the first.
+
+    At 1.7e9 s a float64 resolves only 2.4e-7 s: parsed as floats, the steps
+    between samples would carry that rounding into the sample period and the
+    DMP fit's derivatives. The decimal text is exact, so the differences are
+    taken there (a model depends only on time within each demonstration).
+    """
+    t = _numbers(path, rows, lines, col_index, "t")
+    finite = t[np.isfinite(t)]
+    if not (finite.size and np.max(np.abs(finite)) > EPOCH_TIME):
+        return t
+    cells = [r[col_index].strip() for r in rows]
+    try:
+        origin = Decimal(cells[0])
+        relative = np.array([float(Decimal(c) - origin) for c in cells])
+    except (InvalidOperation, ValueError):
+        return t  # a cell Decimal cannot read but float can: keep the floats (the checks below still run)
+    return relative
+
+
 def read_demonstrations_csv(path, task=None, min_samples=MIN_SAMPLES, unit_tolerance=UNIT_TOLERANCE):
     """Read a demonstration set from one CSV file (DESIGN §3).
 
@@ -267,6 +293,9 @@ def read_demonstrations_csv(path, task=None, min_samples=MIN_SAMPLES, unit_toler
     Returns
     -------
     DemonstrationSet
+        Time stamps as written, except in a file whose stamps go beyond
+        :data:`EPOCH_TIME` (a clock's epoch, e.g. Unix seconds): there they are
+        read exactly relative to the file's first stamp.
 
     Raises
     ------
@@ -289,7 +318,7 @@ def read_demonstrations_csv(path, task=None, min_samples=MIN_SAMPLES, unit_toler
     empty = np.flatnonzero(labels == "")
     if len(empty):
         raise InputError("empty demo label", file=path, line=int(lines[empty[0]]), column="demo")
-    t = _numbers(path, rows, lines, header.index("t"), "t")
+    t = _demo_times(path, rows, lines, header.index("t"))
     channels = {}
     for name in task.arms:
         for channel, i in arms[name].items():
