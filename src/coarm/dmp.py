@@ -60,7 +60,12 @@ Targets ``f = tau_j^2 ydd - alpha_z (beta_z (g - y) - tau_j yd)`` (orientation:
 ``omega`` from ``2 log(q_{i+1} * conj(q_i))``, second-order central differences
 on the recorded, possibly non-uniform time stamps; no resampling), goal ``g`` =
 the last sample, solved by ridge least squares on the normalized basis
-features, each sample weighted by the time it spans.
+features, each sample weighted by the time it spans. A demonstration has at most
+one basis function per two samples (:func:`basis_count`). Each sample's features
+fill a window of consecutive basis functions, so the normal equations are
+banded and a banded Cholesky factorization solves them in time and memory
+linear in the basis count; singular normal equations (no regularization and
+basis functions with too few samples near them) are an :class:`InputError`.
 
 Switching
 ---------
@@ -112,19 +117,25 @@ class DMPSettings(SettingsBase):
     least squares stay well determined. Measured on 20 s demonstrations with
     such graspers: 6 per second leaves the grasper at 0.6-0.9 % of its range
     (RMS), too close to a 1 % target; 8 per second gives 0.15 %, with 0.02 mm
-    and 0.005 degrees of path error; 4 per second 2-2.6 %.
+    and 0.005 degrees of path error; 4 per second 2-2.6 %. Whatever
+    ``basis_per_second`` or ``n_basis`` ask for, a demonstration gets at most one
+    basis function per two of its samples (:func:`basis_count`): more would leave
+    the least squares under-determined.
     """
 
     basis_per_second: float = setting(
         8.0,
-        "basis functions per second of demonstration: the forcing term's time resolution",
+        "basis functions per second of demonstration: the forcing term's time resolution (at most one per two samples)",
         unit="1/s",
         low=0.0,
         high=1000.0,
         low_open=True,
     )
     n_basis: int = setting(
-        0, "basis functions per demonstration and channel; 0 = from basis_per_second", low=0, high=100000
+        0,
+        "basis functions per demonstration and channel; 0 = from basis_per_second (at most one per two samples)",
+        low=0,
+        high=100000,
     )
     basis_overlap: float = setting(
         0.5, "value of a basis function at its neighbours' centres (sets the widths)", low=0.05, high=0.95
@@ -162,7 +173,7 @@ class DMPSettings(SettingsBase):
 # ---------------------------------------------------------------------------------------
 
 
-def basis_count(duration, settings):
+def basis_count(duration, settings, n_samples=None):
     """Number of basis functions for a demonstration.
 
     Parameters
@@ -170,16 +181,41 @@ def basis_count(duration, settings):
     duration : float
         ``tau_j``, seconds.
     settings : DMPSettings
+    n_samples : int, optional
+        The demonstration's sample count, which caps the count (see Notes).
+        Without it (``None``), uncapped.
 
     Returns
     -------
     int
         ``settings.n_basis`` if set, else ``ceil(basis_per_second * duration) + 1``
-        (so the spacing is at most ``1 / basis_per_second`` seconds), at least 2.
+        (so the spacing is at most ``1 / basis_per_second`` seconds), at least 2
+        and at most ``max(2, n_samples // 2)``.
+
+    Notes
+    -----
+    The cap, one basis function per two samples: ``N`` basis functions have ``N``
+    weights per channel and ``n`` samples give ``n`` equations, so beyond ``N = n``
+    the least squares are under-determined (the unregularized normal equations
+    are singular and the regularization alone decides the weights). ``N = n`` is
+    determined only for evenly spaced samples: recorded time stamps jitter, and
+    two samples much closer than the basis spacing count nearly as one equation
+    (measured: a 5 Hz copy of a built-in demonstration whose last sample is 16 ms
+    after the one before is singular at ``N = n`` without regularization). At
+    ``N = n / 2`` the fit stays over-determined by a factor of two, the
+    unregularized normal equations of evenly spaced samples have condition number
+    ~600 (default overlap, 100-2000 samples), and the basis spacing, two sample
+    periods, is still the shortest period the samples can represent (their
+    Nyquist period). The 125 Hz built-in (16 samples per basis function) and 30 Hz JIGSAWS
+    (4) demonstrations stay below the cap at the default 8 per second.
     """
     if settings.n_basis:
-        return int(settings.n_basis)
-    return max(2, int(math.ceil(settings.basis_per_second * duration - 1e-9)) + 1)
+        count = int(settings.n_basis)
+    else:
+        count = max(2, int(math.ceil(settings.basis_per_second * duration - 1e-9)) + 1)
+    if n_samples is not None:
+        count = min(count, max(2, int(n_samples) // 2))
+    return count
 
 
 def basis_width(n_basis, overlap):
@@ -291,6 +327,66 @@ def _sample_weights(t):
     return w / w.sum()
 
 
+#: The fit refuses normal equations whose Cholesky pivots (squared) span more than this ratio:
+#: their condition number is at least the inverse, and the weights would be rounding noise.
+_SINGULAR_PIVOT_RATIO = 1e-13
+
+
+def _solve_normal_equations(gram, rhs, regularization, window):
+    """Solve the ridge normal equations ``(G + lambda I) v = b`` of the weight fit, banded.
+
+    Every sample's features fill a window of ``2 window + 1`` consecutive basis
+    functions (:func:`basis_features`), so ``G`` is exactly banded with half-bandwidth
+    ``2 window``: a banded Cholesky factorization solves it in time and memory
+    linear in the basis count (the same system a dense solve would; the weights
+    agree to rounding).
+
+    Parameters
+    ----------
+    gram : scipy.sparse matrix, shape (N, N)
+        ``G``, symmetric positive semi-definite.
+    rhs : ndarray, shape (N, C)
+    regularization : float
+        ``lambda`` relative to the mean diagonal of ``G``.
+    window : int
+        :func:`basis_window` of the features.
+
+    Returns
+    -------
+    ndarray, shape (N, C)
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        The (regularized) normal equations are singular or numerically so.
+    """
+    import scipy.linalg
+
+    n_basis = gram.shape[0]
+    u = min(2 * window, n_basis - 1)
+    # upper banded storage (scipy.linalg.cholesky_banded): ab[u + i - j, j] = G[i, j] for i <= j
+    ab = np.zeros((u + 1, n_basis))
+    for k in range(u + 1):
+        ab[u - k, k:] = gram.diagonal(k)
+    entries = gram.tocoo()
+    if np.any(np.abs(entries.row - entries.col)[entries.data != 0.0] > u):
+        raise AssertionError("the normal equations are wider than the basis window")  # a bug, never the input
+    diag = ab[u]
+    ridge = regularization * float(np.mean(diag))
+    diag += max(ridge, 1e-300)
+    try:
+        chol = scipy.linalg.cholesky_banded(ab, lower=False, check_finite=False)
+    except np.linalg.LinAlgError:
+        raise np.linalg.LinAlgError("the normal equations are singular") from None
+    pivots = chol[u] ** 2
+    if not pivots.min() > _SINGULAR_PIVOT_RATIO * pivots.max():
+        raise np.linalg.LinAlgError("the normal equations are numerically singular")
+    v = scipy.linalg.cho_solve_banded((chol, False), rhs, check_finite=False)
+    if not np.all(np.isfinite(v)):
+        raise np.linalg.LinAlgError("the weights are not finite numbers")
+    return v
+
+
 def fit_dmp(t, values, quaternions, settings=None):
     """Fit the DMPs of one demonstration's follower channels.
 
@@ -313,8 +409,7 @@ def fit_dmp(t, values, quaternions, settings=None):
         ``rate`` (n, D + 3A): demonstrated velocities (units/s and rad/s);
         ``width`` (float): ``h``; ``elapsed`` (n,): ``t - t[0]``.
     """
-    import scipy.linalg  # fit time only: the control path never needs scipy
-    import scipy.sparse
+    import scipy.sparse  # fit time only: the control path never needs scipy
 
     settings = DMPSettings() if settings is None else settings
     t = np.asarray(t, dtype=float)
@@ -340,7 +435,7 @@ def fit_dmp(t, values, quaternions, settings=None):
     target_q = tau**2 * omegad - alpha * (beta * 2.0 * quaternion_log(err) - tau * omega)
     targets = np.concatenate([target, target_q.reshape(len(t), 3 * n_arms)], axis=1)
 
-    n_basis = basis_count(tau, settings)
+    n_basis = basis_count(tau, settings, len(t))
     width = basis_width(n_basis, settings.basis_overlap)
     progress = elapsed / tau
     x = np.exp(-ALPHA_X * progress)
@@ -352,11 +447,9 @@ def fit_dmp(t, values, quaternions, settings=None):
     design = scipy.sparse.diags(x) @ features @ scipy.sparse.diags(1.0 / centre_x)
     sw = _sample_weights(elapsed)
     weighted = scipy.sparse.diags(sw) @ design
-    gram = (design.T @ weighted).toarray()
+    gram = (design.T @ weighted).tocsr()
     rhs = np.asarray(weighted.T @ targets)
-    ridge = settings.regularization * float(np.mean(np.diag(gram)))
-    gram[np.diag_indices(n_basis)] += max(ridge, 1e-300)
-    v = scipy.linalg.solve(gram, rhs, assume_a="pos")
+    v = _solve_normal_equations(gram, rhs, settings.regularization, basis_window(n_basis, width))
     weights = v / centre_x[:, None]
     rate = np.concatenate([yd, omega.reshape(len(t), 3 * n_arms)], axis=1)
     return {
@@ -732,7 +825,21 @@ def fit_follower_dmps(demos, settings=None):
         vals += [demo.arms[s.split(".", 1)[0]].scalars[s.split(".", 1)[1]][:, None] for s in scalars]
         values = np.concatenate(vals, axis=1)
         quats = np.stack([demo.arms[a].orientation for a in arms], axis=1)
-        fit = fit_dmp(demo.t, values, quats, settings)
+        try:
+            fit = fit_dmp(demo.t, values, quats, settings)
+        except np.linalg.LinAlgError as e:
+            n = basis_count(demo.duration, settings, demo.n_samples)
+            raise demo._error(
+                f"the follower DMP fit failed: {e} ({n} basis functions for {demo.n_samples} samples over"
+                f" {demo.duration:g} s, regularization {settings.regularization:g}); raise --regularization"
+                " (default 1e-6) or lower --basis-per-second / --n-basis"
+            ) from None
+        except MemoryError:
+            n = basis_count(demo.duration, settings, demo.n_samples)
+            raise demo._error(
+                f"out of memory fitting the follower DMPs ({n} basis functions for {demo.n_samples} samples);"
+                " lower --basis-per-second / --n-basis or split the recording"
+            ) from None
         fit["value"] = np.concatenate([values, quats.reshape(len(values), -1)], axis=1)
         parts.append(fit)
     n_basis = np.array([len(p["weights"]) for p in parts], dtype=np.int64)

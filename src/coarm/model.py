@@ -171,9 +171,10 @@ class Model:
             raise ModelFileError(f"demo {j}: the DMPs' goal is not the demonstration's last follower sample")
         for j, tau in enumerate(dm.duration):
             n = int(dm.basis_offset[j + 1] - dm.basis_offset[j])
-            if n != basis_count(float(tau), ds) or not math.isclose(
-                dm.basis_width[j], basis_width(n, ds.basis_overlap), rel_tol=1e-9
-            ):
+            n_samples = int(dm.sample_offset[j + 1] - dm.sample_offset[j])
+            # the count is capped at the sample count; a model fitted before the cap may hold the uncapped one
+            counts = (basis_count(float(tau), ds, n_samples), basis_count(float(tau), ds))
+            if n not in counts or not math.isclose(dm.basis_width[j], basis_width(n, ds.basis_overlap), rel_tol=1e-9):
                 raise ModelFileError(
                     f"demo {j}: the DMPs' {n} basis functions of width {dm.basis_width[j]:g} are not those the"
                     " settings give"
