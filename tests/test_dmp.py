@@ -283,6 +283,151 @@ def test_windowed_basis_equals_the_full_sum():
 
 
 # ---------------------------------------------------------------------------------------
+# the weight fit: banded solve, basis count cap, singular fits
+# ---------------------------------------------------------------------------------------
+
+
+def dense_reference_weights(t, values, settings, n_basis):
+    """The ridge fit of the 1-D channels done the obvious way: every basis function, dense solve."""
+    e = t - t[0]
+    tau = e[-1]
+    yd = np.gradient(values, e, axis=0)
+    ydd = np.gradient(yd, e, axis=0)
+    target = tau**2 * ydd - settings.alpha_z * (settings.beta_z * (values[-1] - values) - tau * yd)
+    p = e / tau
+    width = basis_width(n_basis, settings.basis_overlap)
+    psi = np.exp(-width * (p[:, None] - np.arange(n_basis) / (n_basis - 1)) ** 2)
+    centre_x = np.exp(-np.log(100.0) * np.arange(n_basis) / (n_basis - 1))
+    design = np.exp(-np.log(100.0) * p)[:, None] * psi / psi.sum(axis=1, keepdims=True) / centre_x
+    h = np.diff(e)
+    sw = np.r_[h, 0.0] / 2 + np.r_[0.0, h] / 2
+    gram = design.T @ (sw[:, None] / sw.sum() * design)
+    rhs = design.T @ (sw[:, None] / sw.sum() * target)
+    gram += settings.regularization * np.mean(np.diag(gram)) * np.eye(n_basis)
+    return np.linalg.solve(gram, rhs) / centre_x[:, None]
+
+
+@hsettings(max_examples=40, deadline=None)
+@given(
+    n=st.integers(20, 300),
+    basis_fraction=st.floats(0.05, 0.5),
+    overlap=st.floats(0.1, 0.9),
+    regularization=st.sampled_from([1e-6, 1e-4, 1e-2, 1.0]),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_banded_fit_equals_a_dense_solve(n, basis_fraction, overlap, regularization, seed):
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(rng.uniform(0.2, 1.0, n)) * rng.uniform(0.001, 1.0)  # non-uniform, any duration
+    values = np.cumsum(rng.normal(size=(n, 2)), axis=0) * 0.01
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1, 1))  # constant orientation: zero orientation forcing
+    n_basis = max(2, int(basis_fraction * n))
+    settings = DMPSettings(n_basis=n_basis, basis_overlap=overlap, regularization=regularization)
+    fit = fit_dmp(t, values, q, settings)
+    reference = dense_reference_weights(t, values, settings, n_basis)
+    assert fit["weights"].shape == (n_basis, 5)
+    scale = np.abs(reference).max(axis=0)
+    np.testing.assert_allclose(fit["weights"][:, :2], reference, rtol=0, atol=1e-8 * scale.max())
+    np.testing.assert_array_equal(fit["weights"][:, 2:], 0.0)
+
+
+def test_basis_count_is_capped_at_one_per_two_samples():
+    d = follower_demo(0, duration=20.0, rate=5.0)  # 101 samples; 8 per second would be 161
+    assert basis_count(d.duration, DMPSettings()) == 161
+    assert basis_count(d.duration, DMPSettings(), d.n_samples) == 50
+    assert basis_count(d.duration, DMPSettings(n_basis=100000), d.n_samples) == 50
+    assert basis_count(d.duration, DMPSettings(n_basis=30), d.n_samples) == 30
+    dmps = fit_follower_dmps(demo_set([d]), DMPSettings(n_basis=100000))
+    assert dmps.n_basis[0] == 50
+    # the 125 Hz demonstrations are far below the cap: 8 per second as asked
+    assert dmps.n_basis[0] < basis_count(20.0, DMPSettings())
+
+
+def test_a_long_recording_fits_in_memory_linear_in_its_length():
+    import tracemalloc
+
+    # 30 minutes at 30 Hz: 54 001 samples, 14 401 basis functions; the dense normal
+    # equations alone would be 14 401^2 doubles (1.7 GB)
+    t = np.arange(54001) / 30.0
+    values = np.stack([0.05 * np.sin(t / 7.0), 0.05 * np.cos(t / 3.0), 0.01 * np.sin(t), 0.45 - 0.45 * np.cos(t)], 1)
+    q = quaternion_exp(0.5 * np.stack([np.sin(t / 50.0), np.cos(t / 20.0), 0.3 * t / t[-1]], 1))[:, None, :]
+    tracemalloc.start()
+    try:
+        fit = fit_dmp(t, values, q)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert fit["weights"].shape == (14401, 7) and np.all(np.isfinite(fit["weights"]))
+    # and it is the fit: the forcing term meets the targets (smooth motion, 4 samples per basis function)
+    e = fit["elapsed"]
+    yd = np.gradient(values, e, axis=0)
+    target = e[-1] ** 2 * np.gradient(yd, e, axis=0) - 25.0 * (6.25 * (values[-1] - values) - e[-1] * yd)
+    f = forcing_term(e / e[-1], fit["weights"][:, :4], fit["width"])
+    assert np.abs(f - target)[100:-100].max() < 1e-4 * np.abs(target).max()  # measured 5.5e-6
+    assert peak < 200e6, f"peak {peak / 1e6:.0f} MB"
+
+
+def test_no_regularization_on_sparse_samples_fits(tmp_path):
+    # a 5 Hz recording: 8 basis functions per second would out-number the samples
+    d = follower_demo(0, duration=20.0, rate=5.0, jitter=0.3)
+    dmps = fit_follower_dmps(demo_set([d]), DMPSettings(regularization=0.0))
+    assert dmps.n_basis[0] == d.n_samples // 2
+    assert np.all(np.isfinite(dmps.weights))
+    ridge = fit_follower_dmps(demo_set([d]), DMPSettings())
+    np.testing.assert_allclose(dmps.weights, ridge.weights, rtol=0, atol=1e-3 * np.abs(ridge.weights).max())
+
+
+def gap_demo():
+    """A demonstration with 10 s without samples: basis functions there have no data."""
+    d = follower_demo(0, duration=20.0, rate=25.0)
+    keep = (d.t < 5.0) | (d.t > 15.0)
+    arms = {
+        name: ArmTrajectory(pose=a.pose[keep], scalars={k: v[keep] for k, v in a.scalars.items()})
+        for name, a in d.arms.items()
+    }
+    return Demonstration("gappy", d.t[keep], arms, source="rec.csv")
+
+
+def test_a_singular_fit_is_one_clear_error():
+    demos = demo_set([gap_demo()])
+    fit_follower_dmps(demos)  # the default regularization decides the weights in the gap
+    with pytest.raises(InputError) as e:
+        fit_follower_dmps(demos, DMPSettings(regularization=0.0))
+    message = str(e.value)
+    assert message.startswith("rec.csv: demo 'gappy': ") and "\n" not in message
+    assert "singular" in message and "--regularization" in message and "--basis-per-second" in message
+
+
+def test_a_singular_fit_is_one_line_on_the_command_line(tmp_path, capsys):
+    from coarm import cli
+    from coarm.io import write_demonstrations
+
+    path = tmp_path / "demos.csv"
+    write_demonstrations(path, demo_set([follower_demo(1, duration=12.0, rate=25.0, label="fine"), gap_demo()]))
+    status = cli.main(["fit", str(path), "-o", str(tmp_path / "m.npz"), "--regularization", "0"])
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if line.startswith("coarm fit: error: ")]
+    assert status != 0 and len(errors) == 1 and "Traceback" not in err, err
+    assert "demo 'gappy'" in errors[0] and errors[0] == err.strip().splitlines()[-1]
+
+
+def test_a_capped_model_and_an_uncapped_older_one_load(tmp_path, monkeypatch):
+    import coarm
+    import coarm.dmp
+
+    demos = demo_set([follower_demo(0, duration=12.0, rate=5.0), follower_demo(1, duration=12.0, rate=125.0)])
+    capped = coarm.fit(demos)
+    assert list(capped.dmps.n_basis) == [30, 97]
+    capped.save(tmp_path / "capped.npz")
+    assert list(coarm.load(tmp_path / "capped.npz").dmps.n_basis) == [30, 97]
+    # a model fitted before the cap: 97 basis functions for the 61 samples of the 5 Hz demo
+    uncapped = coarm.dmp.basis_count
+    monkeypatch.setattr(coarm.dmp, "basis_count", lambda duration, settings, n=None: uncapped(duration, settings))
+    coarm.fit(demos).save(tmp_path / "old.npz")
+    monkeypatch.undo()
+    assert list(coarm.load(tmp_path / "old.npz").dmps.n_basis) == [97, 97]
+
+
+# ---------------------------------------------------------------------------------------
 # speed changes and halts
 # ---------------------------------------------------------------------------------------
 
