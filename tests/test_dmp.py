@@ -414,17 +414,18 @@ def test_a_capped_model_and_an_uncapped_older_one_load(tmp_path, monkeypatch):
     import coarm
     import coarm.dmp
 
-    demos = demo_set([follower_demo(0, duration=12.0, rate=5.0), follower_demo(1, duration=12.0, rate=125.0)])
+    # one model's demonstrations share a rate: two at 5 Hz, the longer one capped
+    demos = demo_set([follower_demo(0, duration=12.0, rate=5.0), follower_demo(1, duration=2.0, rate=5.0)])
     capped = coarm.fit(demos)
-    assert list(capped.dmps.n_basis) == [30, 97]
+    assert list(capped.dmps.n_basis) == [30, 5]
     capped.save(tmp_path / "capped.npz")
-    assert list(coarm.load(tmp_path / "capped.npz").dmps.n_basis) == [30, 97]
-    # a model fitted before the cap: 97 basis functions for the 61 samples of the 5 Hz demo
+    assert list(coarm.load(tmp_path / "capped.npz").dmps.n_basis) == [30, 5]
+    # a model fitted before the cap: 97 and 17 basis functions for the 61 and 11 samples
     uncapped = coarm.dmp.basis_count
     monkeypatch.setattr(coarm.dmp, "basis_count", lambda duration, settings, n=None: uncapped(duration, settings))
     coarm.fit(demos).save(tmp_path / "old.npz")
     monkeypatch.undo()
-    assert list(coarm.load(tmp_path / "old.npz").dmps.n_basis) == [97, 97]
+    assert list(coarm.load(tmp_path / "old.npz").dmps.n_basis) == [97, 17]
 
 
 # ---------------------------------------------------------------------------------------
