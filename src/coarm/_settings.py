@@ -12,6 +12,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
+
+import numpy as np
 
 from .errors import SettingsError
 
@@ -45,18 +48,28 @@ class SettingsBase:
             kind = type(f.default)
             meta = f.metadata
             if kind is bool:
-                if not isinstance(value, (bool,)):
+                if not isinstance(value, (bool, np.bool_)):
                     raise SettingsError(f"setting {f.name} must be true or false, got {value!r}")
+                object.__setattr__(self, f.name, bool(value))
                 continue
             if kind in (int, float):
-                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                # any real number, a NumPy scalar too (stored as a plain int or float, so the JSON stays plain);
+                # never a bool, which is a number to Python but not to a person
+                if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
                     raise SettingsError(f"setting {f.name} must be a number, got {value!r}")
-                if kind is int and float(value) != int(value):
-                    raise SettingsError(f"setting {f.name} must be a whole number, got {value!r}")
-                value = kind(value)
+                try:
+                    number = float(value)
+                except OverflowError:  # an int beyond the floats
+                    number = math.inf
                 # every setting is a physical quantity: inf would turn into nan downstream (inf - inf, 0 * inf)
-                if not math.isfinite(value):
+                if not math.isfinite(number):
                     raise SettingsError(f"setting {f.name} must be a finite number, got {value!r}")
+                if kind is int:
+                    if number != int(number):
+                        raise SettingsError(f"setting {f.name} must be a whole number, got {value!r}")
+                    value = int(number) if not isinstance(value, numbers.Integral) else int(value)
+                else:
+                    value = number
                 low, high = meta.get("low"), meta.get("high")
                 if low is not None and (value < low or (meta.get("low_open") and value == low)):
                     op = ">" if meta.get("low_open") else ">="
@@ -67,6 +80,8 @@ class SettingsBase:
             elif kind is str:
                 if not isinstance(value, str):
                     raise SettingsError(f"setting {f.name} must be text, got {value!r}")
+                value = str(value)  # a NumPy string is stored as a plain one
+                object.__setattr__(self, f.name, value)
                 choices = meta.get("choices")
                 if choices and value not in choices:
                     raise SettingsError(f"setting {f.name} must be one of {', '.join(choices)}, got {value!r}")
