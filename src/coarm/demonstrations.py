@@ -13,12 +13,15 @@ demonstration, and every demonstration has every channel the task needs.
 
 from __future__ import annotations
 
+import math
+import numbers
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, SettingsError
 from .geometry import MAX_POSITION, POSE_CHANNELS, POSE_SIZE, make_sign_continuous
 
 #: Quaternions whose norm is within this of 1 are normalized; others are rejected.
@@ -57,6 +60,37 @@ def _check_arm_name(name):
     if not isinstance(name, str) or not _NAME.match(name):
         raise InputError(f"arm name {name!r} is not valid: use letters, digits, '_' or '-', starting with a letter")
     return name
+
+
+def channel_name_problem(name):
+    """Why ``name`` cannot name a scalar channel, or None when it can.
+
+    A scalar channel is written as the column ``ARM.NAME``: the name follows the
+    rule of arm names (letters, digits, ``_`` or ``-``, not starting with a
+    digit or ``-``), so it holds no ``.``, ``,`` or white space, and it is none of
+    the pose channels (:data:`coarm.geometry.POSE_CHANNELS`), which every arm has.
+    """
+    if not isinstance(name, str):
+        return f"is not text (got {type(name).__name__})"
+    if name in POSE_CHANNELS:
+        return f"is a pose channel's name ({', '.join(POSE_CHANNELS)}); name the scalar channel otherwise"
+    if not _NAME.match(name):
+        return "is not valid: use letters, digits, '_' or '-', starting with a letter or '_'"
+    return None
+
+
+def _check_scalar_name(name):
+    problem = channel_name_problem(name)
+    if problem is not None:
+        raise InputError(f"scalar channel name {name!r} {problem}")
+    return name
+
+
+def _check_count(value, what, low):
+    """A whole number >= ``low`` given as an argument (a NumPy integer too, never a bool)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral) or value < low:
+        raise SettingsError(f"{what} must be a whole number >= {low}, got {value!r}")
+    return int(value)
 
 
 def _names(value):
@@ -114,6 +148,16 @@ class ArmTrajectory:
 
     pose: np.ndarray
     scalars: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        # the values are checked (and located) when a DemonstrationSet is made; the names here, where they are given
+        if not isinstance(self.scalars, Mapping):
+            raise TypeError(
+                f"ArmTrajectory scalars must be a dict of channel name to array, got {type(self.scalars).__name__}"
+            )
+        for name in self.scalars:
+            _check_scalar_name(name)
+        object.__setattr__(self, "scalars", dict(self.scalars))
 
     @property
     def position(self):
@@ -198,6 +242,19 @@ class Demonstration:
         return InputError(message, file=file, line=line, column=column)
 
 
+def _floats(demo, values, what, column):
+    """``values`` as a new float array; values that are not numbers refused naming ``what``."""
+    try:
+        return np.array(values, dtype=float)
+    except (TypeError, ValueError):
+        raise demo._error(f"{what} must be numbers, got {_sample_text(values)}", column=column) from None
+
+
+def _sample_text(values):
+    text = repr(values)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 def validate_demonstration(
     demo,
     arm_names=None,
@@ -230,7 +287,13 @@ def validate_demonstration(
     InputError
         Naming the file, line (or demo and sample) and column.
     """
-    t = np.asarray(demo.t, dtype=float)
+    if not isinstance(demo, Demonstration):
+        raise TypeError(f"a demonstration must be a coarm.Demonstration, got {type(demo).__name__}")
+    if not isinstance(demo.arms, Mapping):
+        raise TypeError(
+            f"demo {demo.label!r}: arms must be a dict of arm name to ArmTrajectory, got {type(demo.arms).__name__}"
+        )
+    t = _floats(demo, demo.t, "time stamps", "t")
     if t.ndim != 1:
         raise demo._error(f"time stamps must be one-dimensional, got shape {t.shape}", column="t")
     n = len(t)
@@ -262,7 +325,12 @@ def validate_demonstration(
         if name not in demo.arms:
             raise demo._error(f"has no arm {name!r} (arms present: {', '.join(sorted(demo.arms))})")
         arm = demo.arms[name]
-        pose = np.array(arm.pose, dtype=float)
+        if not isinstance(arm, ArmTrajectory):
+            raise TypeError(
+                f"demo {demo.label!r}: arm {name!r} must be a coarm.ArmTrajectory, got {type(arm).__name__}"
+                " (an (n, 7) pose array is ArmTrajectory(pose))"
+            )
+        pose = _floats(demo, arm.pose, f"arm {name!r} pose", f"{name}.x")
         if pose.shape != (n, POSE_SIZE):
             raise demo._error(f"arm {name!r} pose has shape {pose.shape}, expected ({n}, 7)")
         finite = np.isfinite(pose)
@@ -287,7 +355,10 @@ def validate_demonstration(
         pose[:, 3:] = make_sign_continuous(pose[:, 3:] / scale[:, None])
         scalars = {}
         for key, values in arm.scalars.items():
-            v = np.array(values, dtype=float)
+            problem = channel_name_problem(key)
+            if problem is not None:
+                raise demo._error(f"arm {name!r}: scalar channel name {key!r} {problem}")
+            v = _floats(demo, values, f"channel {name}.{key}", f"{name}.{key}")
             if v.shape != (n,):
                 raise demo._error(f"channel {name}.{key} has shape {v.shape}, expected ({n},)")
             bad = np.flatnonzero(~np.isfinite(v))
@@ -309,7 +380,8 @@ class DemonstrationSet:
     task : Task, optional
         Leader and follower arms (default: ``leader`` and ``follower``).
     min_samples : int, optional
-        Fewest samples per demonstration.
+        Fewest samples per demonstration, at least 1 (:func:`coarm.fit` needs
+        more: at least two, and at least the recognition window).
     unit_tolerance : float, optional
         Allowed deviation of quaternion norms from 1 before they are rejected.
 
@@ -317,13 +389,37 @@ class DemonstrationSet:
     ------
     InputError
         On the first problem found, located by file, line and column where known.
+    SettingsError
+        ``min_samples`` or ``unit_tolerance`` out of range.
+    TypeError
+        Something that is not a Demonstration (or an arm that is not an ArmTrajectory).
     """
 
     def __init__(self, demonstrations, task=None, min_samples=MIN_SAMPLES, unit_tolerance=UNIT_TOLERANCE):
+        if task is not None and not isinstance(task, Task):
+            raise TypeError(f"task must be a coarm.Task, got {type(task).__name__}")
         self.task = Task() if task is None else task
-        demos = list(demonstrations)
+        min_samples = _check_count(min_samples, "min_samples", 1)
+        if (
+            isinstance(unit_tolerance, (bool, np.bool_))
+            or not isinstance(unit_tolerance, numbers.Real)
+            or not (math.isfinite(unit_tolerance) and unit_tolerance >= 0)
+        ):
+            raise SettingsError(f"unit_tolerance must be a finite number >= 0, got {unit_tolerance!r}")
+        unit_tolerance = float(unit_tolerance)
+        if isinstance(demonstrations, Demonstration):
+            raise TypeError("demonstrations must be a sequence of coarm.Demonstration; got one (pass [demo])")
+        try:
+            demos = list(demonstrations)
+        except TypeError:
+            raise TypeError(
+                f"demonstrations must be a sequence of coarm.Demonstration, got {type(demonstrations).__name__}"
+            ) from None
         if not demos:
             raise InputError("no demonstrations")
+        for i, d in enumerate(demos):
+            if not isinstance(d, Demonstration):
+                raise TypeError(f"demonstrations[{i}] must be a coarm.Demonstration, got {type(d).__name__}")
         labels = [str(d.label) for d in demos]
         if len(set(labels)) != len(labels):
             dup = next(lab for lab in labels if labels.count(lab) > 1)

@@ -6,7 +6,8 @@ Demonstrations, one file for a whole set, one row per sample::
 
 Column names are ``ARM.CHANNEL``; the column order is free. Pose channels are
 ``x y z qw qx qy qz`` (metres, unit quaternion scalar first); any other channel
-of an arm is a scalar channel. Columns of arms the task does not name, and
+of an arm is a scalar channel, named like an arm (letters, digits, ``_`` or
+``-``). Columns of arms the task does not name, and
 columns without a dot other than ``demo`` and ``t``, are ignored. Rows of one
 demonstration need not be contiguous but must be in increasing ``t``.
 
@@ -37,6 +38,7 @@ from ..demonstrations import (
     Demonstration,
     DemonstrationSet,
     Task,
+    channel_name_problem,
     quaternion_norm_problem,
 )
 from ..errors import InputError
@@ -313,6 +315,11 @@ def read_demonstrations_csv(path, task=None, min_samples=MIN_SAMPLES, unit_toler
     arms = _arms_in_header(header)
     for name in task.arms:
         _require_arm(path, header_line, arms, name)
+        for channel in arms[name]:
+            problem = None if channel in POSE_CHANNELS else channel_name_problem(channel)
+            if problem is not None:
+                message = f"scalar channel name {channel!r} {problem}"
+                raise InputError(message, file=path, line=header_line, column=f"{name}.{channel}")
 
     labels = np.array([r[header.index("demo")].strip() for r in rows], dtype=object)
     empty = np.flatnonzero(labels == "")
