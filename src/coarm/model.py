@@ -19,9 +19,9 @@ import numpy as np
 
 from . import __version__
 from .database import DatabaseSettings, HierarchicalDatabase, database_from_demonstrations
-from .demonstrations import Task
+from .demonstrations import DemonstrationSet, Task
 from .dmp import DMPSettings, FollowerDMPs, basis_count, basis_width, fit_follower_dmps
-from .errors import ModelFileError, SettingsError
+from .errors import InputError, ModelFileError, SettingsError
 from .follower import Follower, FollowerSettings
 from .io import read_npz, write_npz
 from .recognition import RecognitionSettings
@@ -210,23 +210,58 @@ class Model:
 
         Parameters
         ----------
-        settings : FollowerSettings, optional
-            Default: the model's.
+        settings : FollowerSettings or Settings, optional
+            Default: the model's. A whole :class:`Settings` gives its follower
+            and recognition sections (its database and DMP sections must be the
+            model's: they are fixed when the model is fitted).
         recognition : RecognitionSettings, optional
-            Default: the model's.
+            Default: the model's (or that of ``settings`` when it is a :class:`Settings`).
         **changes
             Individual follower or recognition settings to change, e.g.
-            ``feedforward=False`` or ``unknown_distance=0.03``.
+            ``feedforward=False`` or ``unknown_distance=0.03``, applied on top of
+            ``settings`` and ``recognition``.
 
         Returns
         -------
         Follower
+
+        Raises
+        ------
+        TypeError
+            ``settings`` or ``recognition`` of another type.
+        SettingsError
+            An unknown setting, a value out of range, or a change to a setting fixed at fit time.
         """
-        s = self.settings
+        base = self.settings
+        if isinstance(settings, Settings):
+            for section in ("database", "dmp"):
+                if getattr(settings, section) != getattr(base, section):
+                    raise SettingsError(
+                        f"settings: the {section} settings differ from the model's, and they are fixed when the"
+                        " model is fitted; pass settings.follower and settings.recognition, or fit again"
+                    )
+            if recognition is None:
+                recognition = settings.recognition
+            settings = settings.follower
+        if settings is not None and not isinstance(settings, FollowerSettings):
+            raise TypeError(f"settings must be a FollowerSettings (or a whole Settings), got {type(settings).__name__}")
+        if recognition is not None and not isinstance(recognition, RecognitionSettings):
+            raise TypeError(f"recognition must be a RecognitionSettings, got {type(recognition).__name__}")
         if changes:
-            s = s.replace(**changes)
-            settings = s.follower if settings is None else settings
-            recognition = s.recognition if recognition is None else recognition
+            s = dataclasses.replace(
+                base,
+                follower=base.follower if settings is None else settings,
+                recognition=base.recognition if recognition is None else recognition,
+            )
+            changed = s.replace(**changes)
+            for section in ("database", "dmp"):
+                if getattr(changed, section) != getattr(s, section):
+                    name = next(k for k in changes if k.split("__")[-1] in getattr(s, section).to_dict())
+                    raise SettingsError(
+                        f"setting {name!r} is a {section} setting, fixed when the model is fitted:"
+                        " fit again to change it"
+                    )
+            settings, recognition = changed.follower, changed.recognition
         follower_settings = self.settings.follower if settings is None else settings
         if follower_settings.generalization == "blend":
             from .generalization import BlendFollower
@@ -350,13 +385,35 @@ def _check_common_rate(demos):
     periods = np.array([np.median(np.diff(d.t)) for d in demos])
     slow, fast = int(np.argmax(periods)), int(np.argmin(periods))
     if periods[slow] > RATE_SPREAD * periods[fast]:
-        from .errors import InputError
-
         raise InputError(
             f"demonstrations sampled at different rates: {demos[slow].label!r} every {periods[slow] * 1000:.3g} ms, "
             f"{demos[fast].label!r} every {periods[fast] * 1000:.3g} ms; resample them to one rate "
             "(the database compares windows sample by sample at one sample period)"
         )
+
+
+#: Fewest samples of a demonstration :func:`fit` takes whatever the settings: a duration and a sample period
+#: need two. The recognition window needs more (:func:`fit_min_samples`).
+FIT_MIN_SAMPLES = 2
+
+
+def fit_min_samples(settings=None):
+    """Fewest samples per demonstration :func:`fit` takes with these settings.
+
+    A demonstration shorter than the recognition window (``window`` samples)
+    can never be recognized while it is performed: the window spans more of it
+    than it has, and a follower on such a model stays ``starting``.
+
+    Parameters
+    ----------
+    settings : Settings, optional
+
+    Returns
+    -------
+    int
+    """
+    settings = Settings() if settings is None else settings
+    return max(FIT_MIN_SAMPLES, settings.recognition.window)
 
 
 def fit(demos, settings=None):
@@ -374,11 +431,40 @@ def fit(demos, settings=None):
     Raises
     ------
     InputError
-        The demonstrations are sampled at rates more than :data:`RATE_SPREAD`
-        times apart: the recognizer compares the leader with the demonstrations
+        A demonstration with fewer samples than :func:`fit_min_samples`, or
+        demonstrations sampled at rates more than :data:`RATE_SPREAD` times
+        apart: the recognizer compares the leader with the demonstrations
         sample by sample at one sample period, so they must share one.
+    TypeError
+        ``demos`` is not a DemonstrationSet or ``settings`` not a Settings.
     """
-    settings = Settings() if settings is None else settings
+    if not isinstance(demos, DemonstrationSet):
+        raise TypeError(
+            f"demos must be a coarm.DemonstrationSet, got {type(demos).__name__}"
+            " (make one with coarm.DemonstrationSet(demonstrations, task))"
+        )
+    if settings is None:
+        settings = Settings()
+    elif not isinstance(settings, Settings):
+        hint = ""
+        for section, kind in _SECTIONS.items():
+            if isinstance(settings, kind):
+                hint = f" (pass Settings({section}=...))"
+        if isinstance(settings, dict):
+            hint = " (pass Settings.from_dict(...))"
+        raise TypeError(f"settings must be a coarm.Settings, got {type(settings).__name__}{hint}")
+    need = fit_min_samples(settings)
+    for d in demos:
+        if d.n_samples < need:
+            file, line = d.where(0)
+            samples = f"{d.n_samples} sample{'' if d.n_samples == 1 else 's'}"
+            raise InputError(
+                f"demo {d.label!r} has {samples}; fitting needs at least {need}"
+                f" ({FIT_MIN_SAMPLES} to time a motion, and the recognition window of {settings.recognition.window}"
+                " samples must fit inside every demonstration)",
+                file=file,
+                line=line,
+            )
     _check_common_rate(demos)
     database = database_from_demonstrations(demos, settings.database)
     dmps = fit_follower_dmps(demos, settings.dmp)
