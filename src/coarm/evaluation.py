@@ -26,6 +26,7 @@ import time
 
 import numpy as np
 
+from .errors import InputError
 from .geometry import quaternion_angle
 
 #: Follower variants scored by :func:`evaluate_suite`: name -> settings changes.
@@ -122,6 +123,25 @@ def _steps(poses):
     return pos, ang
 
 
+def _check_run_matches(demos, execution, run):
+    """Refuse a run of another execution, or an execution of other demonstrations, before any arithmetic."""
+    name = getattr(execution, "name", None)
+    if tuple(execution.labels) != tuple(demos.labels):
+        raise InputError(
+            f"execution {name!r} replays demonstrations {', '.join(execution.labels)}, the set holds"
+            f" {', '.join(demos.labels)}: score it against the set it was simulated from"
+        )
+    k, n = len(run.t), execution.n_ticks
+    if k != n or not np.array_equal(run.t, execution.t):
+        said = f"{k} ticks, execution {name!r} has {n}" if k != n else f"other tick times than execution {name!r}"
+        raise InputError(
+            f"the run has {said}: score the run of this execution (follower.run(execution.t, execution.states))"
+        )
+    arms = run.poses.shape[1]
+    if arms != len(execution.followers):
+        raise InputError(f"the run commands {arms} follower arms, execution {name!r} has {len(execution.followers)}")
+
+
 def score_run(demos, execution, run, start_exclusion=0.5, switch_exclusion=2.5, pause_settle=0.5):
     """Metrics of one follower run against its execution's ground truth (DESIGN §7).
 
@@ -147,7 +167,14 @@ def score_run(demos, execution, run, start_exclusion=0.5, switch_exclusion=2.5, 
         ``step_max_mm`` / ``step_max_deg``, ``switch`` (after an intent change:
         steps and the final distance to the new demo's follower path),
         ``holding_fraction``, ``tick_us``. Statistics are ``{median, p95, max, n}``.
+
+    Raises
+    ------
+    InputError
+        ``run`` is not a run of ``execution`` (other ticks or other followers),
+        or ``execution`` is not one of ``demos``.
     """
+    _check_run_matches(demos, execution, run)
     t = execution.t
     truth = execution.follower_state()
     poses = run.states

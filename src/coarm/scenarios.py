@@ -224,9 +224,13 @@ def _sample_times(end, rate):
     return np.arange(n) / rate
 
 
-def _check_generator_args(seed, rate):
+def _check_seed(seed):
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise SettingsError(f"seed must be a whole number >= 0, got {seed!r}")
+
+
+def _check_generator_args(seed, rate):
+    _check_seed(seed)
     if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
         raise SettingsError(f"sample rate must be a positive number of Hz, got {rate!r}")
     if rate < 10.0:
@@ -898,8 +902,10 @@ class _TimeMap:
             rate = np.where(up, minimum_jerk(xu), rate)
         phase = np.interp(g, self.time_grid, self.phase_grid)
         if len(self.at):
+            # the ramp's interpolated phase may round a hair past the pause's exact phase: the ramp down stops
+            # at it (else the running maximum below would carry the excess into the pause)
+            phase = np.where(down, np.minimum(phase, self.at[ii]), phase)
             phase = np.where(paused, self.at[ii], phase)
-            # the ramp's interpolated phase may round a hair past the pause's exact phase
             phase = np.maximum.accumulate(phase)
         speed = self.speed_fn(phase) * rate
         return phase, paused, speed
@@ -1048,8 +1054,7 @@ def simulate_operator(demos, demo, profile=None, rate=500.0, seed=0, name=None):
         raise SettingsError(f"profile must be an OperatorProfile, got {type(profile).__name__}")
     if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
         raise SettingsError(f"control rate must be a positive number of Hz, got {rate!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise SettingsError(f"seed must be a whole number >= 0, got {seed!r}")
+    _check_seed(seed)
     ja = _demo_index(demos, demo, "demo")
     leaders, followers = demos.task.leaders, demos.task.followers
     wander_rng, noise_rng, flip_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(3))
@@ -1263,7 +1268,15 @@ def standard_executions(demos, seed=0, rate=500.0):
     Returns
     -------
     dict of str to Execution
+
+    Raises
+    ------
+    SettingsError
+        A seed that is not a whole number >= 0, or a control rate that is no positive number of Hz.
     """
+    _check_seed(seed)
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
+        raise SettingsError(f"control rate must be a positive number of Hz, got {rate!r}")
     out = {}
     for i, (name, (j, profile)) in enumerate(standard_profiles(demos).items()):
         if profile.switch_to is not None and len(demos) < 2:
