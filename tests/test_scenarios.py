@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -456,6 +456,8 @@ def test_speed_knots_and_callables(pegs):
     rate=st.sampled_from([125.0, 500.0, 1000.0]),
     seed=st.integers(0, 2**31),
 )
+# the ramp into the pause once rounded 5.6e-17 past the pause's phase, and the running maximum carried it into the pause
+@example(speed=1.78125, pause=1.0, window=(0.25, 0.5), demo=1, rate=500.0, seed=174)
 def test_ground_truth_is_consistent_for_any_profile(pegs, speed, pause, window, demo, rate, seed):
     at = moving_phase(pegs[demo], ["leader"], *window)
     profile = OperatorProfile(speed=speed, wander=(0.7, 1.4), pauses=((at, pause),), position_noise=1e-4)
