@@ -893,3 +893,26 @@ def test_dmp_benchmark_reports_every_backend():
     speedup = result["dmp_speedup_vs_movement_primitives"]
     assert speedup is None or speedup > 0.0
     assert result["dmp_settings"]["n_basis"] == 161
+
+
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_a_copied_integrator_is_independent_and_in_the_same_state(dmps, how):
+    # the read-outs are views of the buffers the kernels fill: a copy must rebuild them on its own buffers
+    import copy
+    import pickle
+
+    it = DMPIntegrator(dmps)
+    for _ in range(300):
+        it.step(DT, 1.0)
+    twin = copy.deepcopy(it) if how == "deepcopy" else pickle.loads(pickle.dumps(it))
+    for k in range(300):
+        nu = 1.0 + 0.5 * math.sin(k / 30.0)
+        it.step(DT, nu)
+        twin.step(DT, nu)
+        for name in ("pose", "position", "orientation", "velocity", "scalars", "scalar_rates"):
+            assert np.array_equal(getattr(twin, name), getattr(it, name)), name
+    for name in ("pose", "position", "orientation", "velocity", "scalars", "scalar_rates"):
+        assert not getattr(twin, name).flags.writeable
+    pose = it.pose.copy()
+    twin.step(DT, 1.0)
+    assert np.array_equal(it.pose, pose) and not np.array_equal(twin.pose, pose)

@@ -1220,7 +1220,8 @@ class DMPIntegrator:
     of preallocated buffers that every :meth:`step` refills: copy what you keep
     (or use :meth:`read_pose` / :meth:`read_velocity` with arrays of your own). :meth:`step`
     allocates nothing in the compiled backend, never compiles and does no I/O;
-    the kernels are compiled by :meth:`warm_up` at construction.
+    the kernels are compiled by :meth:`warm_up` at construction. A copy
+    (``copy.deepcopy``, ``pickle``) is an independent integrator in the same state.
     """
 
     def __init__(self, dmps, settings=None, demo=0):
@@ -1249,17 +1250,37 @@ class DMPIntegrator:
         self._psi = np.zeros(2 * int(meta[:, 3].max()) + 1)
         # read-out buffer the kernels fill at the end of every step: poses, velocities, scalar rates
         self._out = np.zeros(13 * a + dmps.n_scalars)
+        self._bind_views()
+        self._demo = 0
+        self.warm_up()
+        self.reset(demo)
+
+    #: The read-outs: read-only views of ``_out`` and ``_state``, rebuilt by :meth:`_bind_views`.
+    _VIEWS = ("_pose", "_velocity", "_scalar_rates", "_position", "_orientation", "_scalars")
+
+    def _bind_views(self):
+        """Make the read-out views of the buffers the kernels fill (at construction and after a copy)."""
+        d, a = self._d, self._a
         self._pose = self._out[: 7 * a].reshape(a, 7)
         self._velocity = self._out[7 * a : 13 * a].reshape(a, 6)
         self._scalar_rates = self._out[13 * a :]
         self._position = self._pose[:, :3]
         self._orientation = self._pose[:, 3:]
         self._scalars = self._state[3 * a : d]
-        for view in (self._pose, self._velocity, self._scalar_rates, self._position, self._orientation, self._scalars):
-            view.flags.writeable = False
-        self._demo = 0
-        self.warm_up()
-        self.reset(demo)
+        for name in self._VIEWS:
+            getattr(self, name).flags.writeable = False
+
+    def __getstate__(self):
+        # a view would be copied or pickled as an array of its own, cut off from the buffer the
+        # kernels write: leave the views out and make them again from the copied buffers
+        state = self.__dict__.copy()
+        for name in self._VIEWS:
+            state.pop(name, None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._bind_views()
 
     # -- kernels -------------------------------------------------------------------------
     def warm_up(self):
