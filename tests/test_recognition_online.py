@@ -499,3 +499,31 @@ def test_recognizer_warm_up_leaves_no_trace(peg):
     r = recognizer.result
     assert r.status == WAITING and r.updates == 0 and recognizer.observations.count == 0
     assert np.all(r.sequence == -1) and recognizer.observations.last_time == -math.inf
+
+
+@pytest.mark.parametrize("bad", [math.inf, math.nan, -math.inf])
+def test_a_non_finite_time_is_no_observation_and_never_the_latest(bad):
+    ow = ObservationWindow(3, PERIOD, 7, max_gap=0.25)
+    pose = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    assert ow.push(0.0, pose) == 1
+    assert ow.push(bad, pose) == 0
+    assert ow.last_time == 0.0
+    assert ow.push(PERIOD, pose) == 1  # time goes on
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-300, 0.5, 1.0 - 2e-3, 1.0 + 2e-3, 100.0, 1e200])
+def test_a_quaternion_off_unit_is_a_missing_observation(scale):
+    from coarm.demonstrations import UNIT_TOLERANCE
+
+    ow = ObservationWindow(3, PERIOD, 14, max_gap=0.25)
+    unit = np.array([0.01, 0.02, 0.03, 0.5, 0.5, 0.5, 0.5] * 2)
+    assert ow.push(0.0, unit) == 1
+    for arm in range(2):
+        bad = unit.copy()
+        bad[7 * arm + 3 : 7 * arm + 7] *= scale
+        assert ow.push(PERIOD, bad) == 0  # either arm's quaternion: a missing sample
+        assert ow.last_time == 0.0
+    near = unit.copy()
+    near[3:7] *= 1.0 + 0.5 * UNIT_TOLERANCE  # within the files' tolerance: an observation, normalized
+    assert ow.push(PERIOD, near) == 1
+    assert abs(np.linalg.norm(ow.newest[3:7]) - 1.0) <= 1e-12

@@ -57,6 +57,7 @@ import numpy as np
 
 from ._settings import SettingsBase, setting
 from .compiled import BACKENDS, jit, resolve_backend
+from .demonstrations import UNIT_TOLERANCE
 from .errors import InputError
 from .geometry import MAX_POSITION, POSE_SIZE, pose_distance
 
@@ -728,6 +729,7 @@ _KERNEL = jit(_search_kernel)
 #: An observation this close before a grid time (seconds) reaches it: above the rounding of
 #: time stamps made relative to a Unix-epoch origin (~2.4e-7 s each), far below any sample period.
 GRID_TOLERANCE = 1e-6
+_INF = math.inf  # a module constant: one lookup on the per-tick path
 
 
 class ObservationWindow:
@@ -740,8 +742,9 @@ class ObservationWindow:
     between the two valid observations around each grid time), so a window of
     ``w`` samples spans the same time as ``w`` consecutive demonstration samples
     whatever the control rate. A pause fills the window with the same pose; a
-    non-finite observation is skipped (the next valid one is interpolated against
-    the last valid one); after a gap longer than ``max_gap`` the window restarts
+    missing observation (a non-finite entry, or a quaternion off unit by more
+    than :data:`~coarm.demonstrations.UNIT_TOLERANCE`) is skipped (the next valid
+    one is interpolated against the last valid one); after a gap longer than ``max_gap`` the window restarts
     at the new observation instead of inventing a straight-line motion across
     the gap.
 
@@ -773,10 +776,10 @@ class ObservationWindow:
         self.max_gap = float(max_gap)
         self._tolerance = min(GRID_TOLERANCE, 1e-3 * self.period)
         self._arms = self.state_size // POSE_SIZE
+        self._pose_starts = tuple(range(0, self.state_size, POSE_SIZE))  # where each arm's pose starts
         self._ring = np.zeros((self.size, self.state_size))
         self._out = np.zeros((self.size, self.state_size))
-        self._last = np.zeros(self.state_size)
-        self._new = np.zeros(self.state_size)
+        self._last = [0.0] * self.state_size  # the last valid observation, sign-aligned, as Python floats
         self.reset()
 
     def reset(self):
@@ -817,23 +820,37 @@ class ObservationWindow:
         t : float
             Time stamp, seconds.
         state : ndarray, shape (7 L,)
-            Leader state; any non-finite entry makes it a missing sample.
+            Leader state; a non-finite entry or a quaternion off unit makes it a missing sample.
 
         Returns
         -------
         int
             Number of new grid samples: 0 for a missing, repeated or backward
             observation or one that falls before the next grid time.
+
+        Notes
+        -----
+        A missing sample is one with a non-finite (or absurdly large) entry, or a
+        quaternion whose norm is off unit by more than
+        :data:`~coarm.demonstrations.UNIT_TOLERANCE` (the rule of the files: a
+        zero or scaled quaternion is no rotation one can trust); a quaternion
+        within it is normalized where it is interpolated. A non-finite time
+        stamp is ignored like one that does not increase: it never becomes
+        :attr:`last_time`.
         """
-        if not t > self.last_time:
+        if not self.last_time < t < _INF:
             return 0
         # a handful of numbers: as Python floats, every step here is cheaper than a NumPy call
         n = state.tolist()
-        for v in n:
-            if not -MAX_POSITION <= v <= MAX_POSITION:  # NaN, inf, or no pose at all: a missing sample
+        big, tol, hypot = MAX_POSITION, UNIT_TOLERANCE, math.hypot
+        for i in self._pose_starts:
+            # NaN, inf, no position at all, or a quaternion off unit (zero, scaled: no rotation to trust, the
+            # files' rule): a missing sample. NaN fails every comparison; the norm bounds the quaternion.
+            if not (
+                -big <= n[i] <= big and -big <= n[i + 1] <= big and -big <= n[i + 2] <= big
+                and abs(hypot(n[i + 3], n[i + 4], n[i + 5], n[i + 6]) - 1.0) <= tol
+            ):  # fmt: skip
                 return 0
-        last, new = self._last, self._new
-        new[:] = state
         if self.last_time == -math.inf:
             self.origin = t
         te = t - self.origin
@@ -842,17 +859,16 @@ class ObservationWindow:
             if self.last_time != -math.inf:
                 self.restarts += 1
             self.count = 0
-            self._ring[self._head] = new
+            self._ring[self._head] = n
             self._advance()
-            last[:] = new
+            self._last = n
             self.last_time = t
             self.last_elapsed = self.grid_elapsed = te
             return 1
-        p = last.tolist()
+        p = self._last
         for i in range(3, self.state_size, POSE_SIZE):  # q and -q are one rotation: interpolate on the near side
             if n[i] * p[i] + n[i + 1] * p[i + 1] + n[i + 2] * p[i + 2] + n[i + 3] * p[i + 3] < 0.0:
                 n[i], n[i + 1], n[i + 2], n[i + 3] = -n[i], -n[i + 1], -n[i + 2], -n[i + 3]
-                new[i : i + 4] *= -1.0
         due = int(math.floor((te - self.grid_elapsed + self._tolerance) / self.period))
         if due > self.size:  # only the newest w grid samples can matter
             self.grid_elapsed += (due - self.size) * self.period
@@ -868,7 +884,7 @@ class ObservationWindow:
                 x[i], x[i + 1], x[i + 2], x[i + 3] = x[i] / norm, x[i + 1] / norm, x[i + 2] / norm, x[i + 3] / norm
             self._ring[self._head] = x
             self._advance()
-        last[:] = new
+        self._last = n
         self.last_time = t
         self.last_elapsed = te
         return due
@@ -1539,7 +1555,8 @@ class Recognizer:
         t : float
             Time stamp, seconds.
         state : ndarray, shape (7 L,)
-            Leader state; non-finite entries make it a missing sample.
+            Leader state; a non-finite entry or a quaternion off unit by more than
+            :data:`~coarm.demonstrations.UNIT_TOLERANCE` makes it a missing sample.
 
         Returns
         -------
