@@ -786,3 +786,182 @@ def test_a_switch_converges_onto_the_new_path_continuously(endoscope):
     # velocity continuous: no tick changes the commanded velocity by more than a bounded acceleration allows
     accel = np.linalg.norm(np.diff(converge.velocity[:, 0, :3], axis=0), axis=1) / np.diff(e.t)
     assert accel.max() < 5.0  # m/s^2: the rate slew and the convergence spring keep it far below this
+
+
+# --------------------------------------------------------------------------------------
+# the Python API at run time: copies, time stamps, quaternions, shapes, read-only views
+
+
+def _mid_run_copy_continues(follower, t, states, make_copy, split=3000, stop=6000):
+    """Run to ``split``, copy, and run the original and the copy on to ``stop``: both give the same commands."""
+    follower.reset()
+    for i in range(split):
+        follower.step_into(float(t[i]), states[i])
+    twin = make_copy(follower)
+    for i in range(split, stop):
+        follower.step_into(float(t[i]), states[i])
+        twin.step_into(float(t[i]), states[i])
+        assert np.array_equal(twin.pose, follower.pose) and np.array_equal(twin.scalars, follower.scalars), i
+        assert twin.status == follower.status
+    assert twin.dmp.progress == follower.dmp.progress
+    # the copy is independent: stepping it does not move the original
+    before = follower.pose.copy()
+    twin.step_into(float(t[stop]), states[stop])
+    assert np.array_equal(follower.pose, before)
+
+
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_a_copy_taken_mid_run_continues_exactly_as_the_original(follower, steady, how):
+    import copy
+    import pickle
+
+    _, t, states = steady
+    make = copy.deepcopy if how == "deepcopy" else (lambda f: pickle.loads(pickle.dumps(f)))
+    _mid_run_copy_continues(follower, t, states, make)
+
+
+def test_a_shallow_copy_is_refused_and_the_model_still_pickles(peg, follower, steady):
+    import copy
+    import pickle
+
+    with pytest.raises(TypeError, match="deepcopy"):
+        copy.copy(follower)
+    _, t, states = steady
+    model = pickle.loads(pickle.dumps(peg[1]))
+    a, b = model.follower().run(t[:3000], states[:3000]), peg[1].follower().run(t[:3000], states[:3000])
+    assert np.array_equal(a.poses, b.poses) and np.array_equal(a.status, b.status)
+
+
+def test_pose_and_scalars_are_read_only(follower, steady, clean):
+    _, t, states = steady
+    follower.reset()
+    for i in range(2000):
+        follower.step_into(float(t[i]), states[i])
+    for view in (follower.pose, follower.scalars):
+        with pytest.raises(ValueError, match="read-only"):
+            view[...] = 0.0
+    assert np.array_equal(follower.pose, clean.poses[1999])
+
+
+@pytest.mark.parametrize("bad", [np.inf, np.nan, -np.inf])
+def test_a_non_finite_time_stamp_is_ignored_and_never_becomes_the_latest(follower, steady, clean, bad):
+    _, t, states = steady
+    at = np.array([0, 500, 2000, 2001, 6000])  # the very first tick too
+    tt = np.insert(t, at, bad)
+    ss = np.insert(states, at, states[at], axis=0)
+    ignored = np.zeros(len(tt), bool)
+    ignored[at + np.arange(len(at))] = True
+    run = follower.run(tt, ss)
+    assert run.backward_ticks == len(at)
+    for name in ("poses", "scalars", "phase", "leader_phase", "nu", "status", "demo"):
+        assert np.array_equal(getattr(run, name)[~ignored], getattr(clean, name)), name
+    assert FOLLOWER_STATUS[run.status[-1]] == "following"
+    # and through step(), as a NumPy scalar
+    follower.reset()
+    for i in range(1000):
+        follower.step(t[i], states[i])
+    cmd = follower.step(np.float64(bad), states[1000])
+    assert cmd.t == t[999] and follower.backward_ticks == 1
+    for i in range(1000, 2000):
+        cmd = follower.step(t[i], states[i])
+    assert np.array_equal(cmd.poses, clean.poses[1999]) and cmd.status == "following"
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-12, 0.5, 0.998, 1.002, 100.0])
+def test_a_quaternion_off_unit_is_a_missing_sample(follower, steady, scale):
+    _, t, states = steady
+    lo, hi = int(np.searchsorted(t, FAULT)), int(np.searchsorted(t, FAULT + 0.5))
+    scaled, missing = states.copy(), states.copy()
+    scaled[lo:hi, 3:7] *= scale
+    missing[lo:hi] = np.nan
+    a, b = follower.run(t, scaled), follower.run(t, missing)
+    for name in ("poses", "scalars", "phase", "leader_phase", "nu", "status", "demo"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert (a.status[lo:hi] == HOLDING_MISSING).sum() > 0
+    # np.zeros(7) through step(): no crash, a missing sample
+    follower.reset()
+    for i in range(200):
+        follower.step(t[i], np.zeros(7))
+    assert follower.status == "starting"
+
+
+def test_a_quaternion_within_the_files_tolerance_is_normalized_and_followed(follower, steady, clean):
+    from coarm.demonstrations import UNIT_TOLERANCE
+
+    _, t, states = steady
+    scaled = states.copy()
+    scaled[:, 3:7] *= 1.0 + 0.5 * UNIT_TOLERANCE
+    run = follower.run(t, scaled)
+    assert not (run.status == HOLDING_MISSING).any()
+    assert np.max(np.linalg.norm(run.states[:, :3] - clean.states[:, :3], axis=1)) <= 0.002
+
+
+RULE = r"leader state must have shape \(7,\) = \[x y z qw qx qy qz\] for 1 leader arm \(leader\), got "
+
+
+@pytest.mark.parametrize(
+    ("state", "got"),
+    [("row", r"shape \(1, 7\)"), (6, r"shape \(6,\)"), (8, r"shape \(8,\)"), (1, r"shape \(1,\)"), (None, "None"),
+     ("text", "'abc'")],
+)  # fmt: skip
+def test_a_leader_state_of_the_wrong_shape_is_refused_clearly(peg, steady, state, got):
+    from coarm.errors import InputError
+
+    _, t, states = steady
+    f = peg[1].follower()
+    bad = {"row": states[0][None], None: None, "text": "abc"}.get(state)
+    if isinstance(state, int):
+        bad = np.zeros(state)
+    for tick in range(2):  # a (1,) state once broadcast on the first tick and crashed on the second
+        with pytest.raises(InputError, match=RULE + got):
+            f.step(t[tick], bad)
+        if isinstance(bad, np.ndarray):
+            with pytest.raises(InputError, match=RULE + got):
+                f.step_into(float(t[tick]), bad)
+    assert f.status == "starting" and f.backward_ticks == 0  # nothing happened
+
+
+def test_step_into_wants_an_array_and_a_time_number(peg, steady):
+    from coarm.errors import InputError
+
+    _, t, states = steady
+    f = peg[1].follower()
+    with pytest.raises(TypeError, match=r"np\.asarray.*Follower\.step"):
+        f.step_into(0.0, list(states[0]))
+    for bad_t in (np.array([0.5]), "0.5", None, np.array([0.5, 0.6])):
+        with pytest.raises(InputError, match="time stamp t must be one real number"):
+            f.step(bad_t, states[0])
+        with pytest.raises(InputError, match="time stamp t must be one real number"):
+            f.step_into(bad_t, states[0])
+    f.step(0, states[0])  # an int, a NumPy scalar and a 0-d array are numbers
+    f.step(np.float32(0.002), states[1])
+    f.step(np.array(0.004), states[2])
+    assert f.backward_ticks == 0
+
+
+def test_run_checks_its_arrays(peg, steady):
+    from coarm.errors import InputError
+
+    _, t, states = steady
+    f = peg[1].follower()
+    with pytest.raises(InputError, match="t has 50 time stamps but states has 100 rows"):
+        f.run(t[:50], states[:100])
+    with pytest.raises(InputError, match="t has 100 time stamps but states has 50 rows"):
+        f.run(t[:100], states[:50])
+    with pytest.raises(InputError, match=r"t must be a 1-D array .* got shape \(100, 1\)"):
+        f.run(t[:100, None], states[:100])
+    with pytest.raises(InputError, match=r"states must have shape \(k, 7\).* got shape \(100, 6\)"):
+        f.run(t[:100], states[:100, :6])
+    with pytest.raises(InputError, match=r"states must have shape \(k, 7\).* got shape \(700,\)"):
+        f.run(t[:100], states[:100].reshape(-1))
+
+
+def test_a_seven_vector_on_a_two_leader_model_is_refused(endoscope):
+    from coarm.errors import InputError
+
+    demos, model = endoscope
+    f = model.follower()
+    n = len(demos.task.leaders)
+    assert n >= 2
+    with pytest.raises(InputError, match=rf"shape \({7 * n},\) = .* per arm for {n} leader arms .* got shape \(7,\)"):
+        f.step(0.0, np.zeros(7) + [0, 0, 0, 1, 0, 0, 0])

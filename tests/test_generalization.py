@@ -265,3 +265,42 @@ def test_blend_of_one_demonstration_set(pegs):
     settled = ex.t > 0.5
     err = np.linalg.norm(run.states[settled, :3] - ex.follower_state()[settled, :3], axis=1)
     assert np.median(err) < 1e-3
+
+
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_a_blend_follower_copied_mid_run_continues_exactly(pegs, peg_model, how):
+    import copy
+    import pickle
+
+    ex = standard_executions(pegs, rate=125.0)["steady"]
+    t, states = ex.t, ex.states
+    f = peg_model.follower(generalization="blend")
+    for i in range(600):
+        f.step_into(float(t[i]), states[i])
+    twin = copy.deepcopy(f) if how == "deepcopy" else pickle.loads(pickle.dumps(f))
+    for i in range(600, 1200):
+        f.step_into(float(t[i]), states[i])
+        twin.step_into(float(t[i]), states[i])
+        assert np.array_equal(twin.pose, f.pose) and np.array_equal(twin.weights, f.weights), i
+    for view in (twin.pose, twin.scalars, twin.weights, f.weights):
+        assert not view.flags.writeable
+
+
+def test_the_blend_follower_ignores_non_finite_times_and_checks_shapes(pegs, peg_model):
+    from coarm.errors import InputError
+
+    ex = standard_executions(pegs, rate=125.0)["steady"]
+    t, states = ex.t[:1500], ex.states[:1500]
+    f = peg_model.follower(generalization="blend")
+    clean = f.run(t, states)
+    tt = np.insert(t, [0, 700], [np.inf, np.nan])
+    ss = np.insert(states, [0, 700], states[[0, 700]], axis=0)
+    run = f.run(tt, ss)
+    keep = np.ones(len(tt), bool)
+    keep[[0, 701]] = False
+    assert run.backward_ticks == 2
+    assert np.array_equal(run.poses[keep], clean.poses) and np.array_equal(run.status[keep], clean.status)
+    with pytest.raises(InputError, match=r"leader state must have shape \(7,\)"):
+        f.step(t[0], states[0][None])
+    with pytest.raises(TypeError, match="np.asarray"):
+        f.step_into(float(t[0]), list(states[0]))

@@ -56,6 +56,7 @@ import numpy as np
 from ._settings import SettingsBase, setting
 from .compiled import jit
 from .dmp import DMPIntegrator
+from .errors import InputError
 from .geometry import (
     DEFAULT_ORIENTATION_WEIGHT,
     POSE_SIZE,
@@ -67,6 +68,8 @@ from .geometry import (
     slerp,
 )
 from .recognition import TRACKING, UNKNOWN, WAITING, Recognizer
+
+_INF = math.inf  # a module constant: one lookup on the per-tick path
 
 #: ``nu`` reported for a halted follower (the time constant is then infinite).
 NU_HALTED = 1e6
@@ -241,7 +244,7 @@ class FollowRun:
     tick_seconds : ndarray, shape (k,)
         Wall-clock time each :meth:`Follower.step_into` took.
     backward_ticks : int
-        Ticks ignored because their time stamp did not increase.
+        Ticks ignored because their time stamp did not increase or was not finite.
     gap_ticks : int
         Ticks that came after a gap without ticks longer than the recognizer's
         ``max_gap``: the follower started again from rest at each (a stream
@@ -298,8 +301,8 @@ class Follower:
     nothing it can avoid, never compiles (the kernels are compiled here, at
     construction) and never does I/O. Call it at the control rate with the
     leader's pose; time stamps need not be uniform. A tick whose time does not
-    increase is ignored (the previous command is repeated) and counted in
-    :attr:`backward_ticks`. Any tick interval up to the recognizer's ``max_gap``
+    increase or is not finite is ignored (the previous command is repeated) and
+    counted in :attr:`backward_ticks`. Any tick interval up to the recognizer's ``max_gap``
     (0.25 s: streams at 4 Hz and faster) is followed as one step at the stream's
     own time stamps; after a longer interval without ticks the follower starts
     again from rest where it stood, counted in :attr:`gap_ticks`.
@@ -324,7 +327,11 @@ class Follower:
         self._pose = np.zeros((self.n_followers, POSE_SIZE))
         self._velocity = np.zeros((self.n_followers, 6))
         self._scalars = np.zeros(self.n_scalars)
+        self._bind_views()
         self._nan_state = np.full(model.database.sample_state.shape[1], np.nan)
+        #: The shape every leader state must have: ``(7 L,)``.
+        self._state_shape = (model.database.sample_state.shape[1],)
+        self._leaders = tuple(model.task.leaders)
         self._limits = (s.max_linear_velocity, s.max_angular_velocity)
         # per demonstration, its follower samples (times, positions (n, A, 3)): cheap target look-ups
         off = dm.sample_offset
@@ -381,16 +388,39 @@ class Follower:
         Parameters
         ----------
         t : float
-            Time stamp of the leader sample, seconds.
+            Time stamp of the leader sample, seconds (one real number).
         leader_state : array-like, shape (7 L,)
             Leader pose(s) ``[x y z qw qx qy qz]`` per leader arm, in the model's
-            leader order; a non-finite entry marks a missing sample.
+            leader order (metres; quaternion scalar first, either sign).
 
         Returns
         -------
         FollowerCommand
+
+        Raises
+        ------
+        InputError
+            ``t`` is not one real number, or ``leader_state`` is not numbers of
+            shape ``(7 L,)``: a fault of the caller, never ignored.
+
+        Notes
+        -----
+        Run-time input rules (a stream's faults are not errors; the follower
+        rides through them):
+
+        * A tick whose time stamp does not increase, or is not finite (NaN,
+          ``inf``), is ignored: the command is repeated, nothing else changes,
+          and it is counted in :attr:`backward_ticks`. A non-finite time never
+          becomes the latest time.
+        * A leader state with a non-finite entry, or with a quaternion whose norm
+          is off unit by more than :data:`~coarm.demonstrations.UNIT_TOLERANCE`
+          (a zero quaternion, one scaled by 0.5 or 100), is a *missing sample*:
+          the tick advances the follower, but after ``missing_timeout`` seconds
+          without a valid sample it holds (``holding-missing``). A quaternion
+          within the tolerance is normalized.
         """
-        self.step_into(float(t), np.asarray(leader_state, dtype=float))
+        t = _time_stamp(t)
+        self.step_into(t, self._leader_array(leader_state))
         return FollowerCommand(
             self._t if self._t > -math.inf else float(t), self._pose.copy(), self._scalars.copy(),
             self._velocity.copy(), self.dmp.demo, self.labels[self.dmp.demo], self._phase_out(),
@@ -398,11 +428,30 @@ class Follower:
         )  # fmt: skip
 
     def step_into(self, t, leader_state):
-        """Advance one tick; read the result from :attr:`pose`, :attr:`scalars`, ... (no allocation)."""
-        if not t > self._t:
-            self.backward_ticks += self._t > -math.inf
+        """Advance one tick; read the result from :attr:`pose`, :attr:`scalars`, ... (no allocation).
+
+        The per-tick path of :meth:`step`, under the same run-time input rules
+        (see there): a time stamp that does not increase or is not finite is
+        ignored, a non-finite leader state or a quaternion off unit is a missing
+        sample. Its own checks are kept cheap: ``leader_state`` must be an
+        ``ndarray`` of shape ``(7 L,)`` (:class:`~coarm.errors.InputError`
+        otherwise; anything not an ``ndarray`` raises :class:`TypeError`: pass it
+        through ``np.asarray`` or use :meth:`step`), ``t`` one real number.
+        """
+        try:
+            fits = leader_state.shape == self._state_shape
+        except AttributeError:
+            fits = False
+        if not fits:
+            self._leader_array(leader_state, strict=True)  # raises, saying what is wrong
+        if t.__class__ is not float:
+            t = _time_stamp(t)
+        last = self._t
+        if not last < t < _INF:
+            # time did not increase, or is not finite (at the first tick only a NaN or -inf gets here)
+            self.backward_ticks += 1
             return
-        dt = t - self._t if self._t > -math.inf else 0.0
+        dt = t - last if last > -_INF else 0.0
         if dt > self._max_gap:
             # no tick at all for longer than the recognizer bridges (its window restarts too): the follower
             # has stood at its last command all along, so it starts again from rest instead of covering the
@@ -432,6 +481,33 @@ class Follower:
         target = self._target_rate(rec) if status == FOLLOWING else 0.0
         self._advance(dt, target, rec)
         self._read_out(dt)
+
+    def _leader_array(self, leader_state, strict=False):
+        """``leader_state`` as a float array of shape ``(7 L,)``, or a clear error saying what is wrong.
+
+        ``strict``: :meth:`step_into`'s rule, an ``ndarray`` is required (a :class:`TypeError` otherwise).
+        """
+        if strict and not isinstance(leader_state, np.ndarray):
+            raise TypeError(
+                f"Follower.step_into takes the leader state as a NumPy array of shape {self._state_shape}, got "
+                f"{type(leader_state).__name__}: pass np.asarray(state, dtype=float), or use Follower.step"
+            )
+        try:
+            state = np.asarray(leader_state, dtype=float)
+        except (TypeError, ValueError):
+            state = None
+        if leader_state is None or state is None or state.shape != self._state_shape:
+            got = f"shape {state.shape}" if leader_state is not None and state is not None else repr(leader_state)[:60]
+            raise InputError(f"leader state must have shape {self._state_shape} = {self._state_rule()}, got {got}")
+        return state
+
+    def _state_rule(self):
+        """What a leader state holds, in words."""
+        n = len(self._leaders)
+        arms = ", ".join(self._leaders)
+        if n == 1:
+            return f"[x y z qw qx qy qz] for 1 leader arm ({arms})"
+        return f"[x y z qw qx qy qz] per arm for {n} leader arms ({arms})"
 
     def _safety_status(self, rec, t):
         """Whether the recognizer's answer may drive the follower: :data:`FOLLOWING`, or why it holds."""
@@ -657,13 +733,43 @@ class Follower:
     # -- read-out ---------------------------------------------------------------------------
     @property
     def pose(self):
-        """ndarray, shape (n_followers, 7): the last command's poses (a view)."""
-        return self._pose
+        """ndarray, shape (n_followers, 7): the last command's poses (a read-only view: copy what you keep)."""
+        return self._pose_view
 
     @property
     def scalars(self):
-        """ndarray, shape (n_scalars,): the last command's scalar channels (a view)."""
-        return self._scalars
+        """ndarray, shape (n_scalars,): the last command's scalar channels (a read-only view)."""
+        return self._scalars_view
+
+    #: Read-only views handed out, and the internal (writable) arrays they show.
+    _READ_ONLY_VIEWS = (("_pose_view", "_pose"), ("_scalars_view", "_scalars"))
+
+    def _bind_views(self):
+        """Make the read-only views of the command buffers (at construction and after a copy)."""
+        for view, base in self._READ_ONLY_VIEWS:
+            if hasattr(self, base):
+                v = getattr(self, base).view()
+                v.flags.writeable = False
+                setattr(self, view, v)
+
+    # -- copies -----------------------------------------------------------------------------
+    def __getstate__(self):
+        # views would be copied as arrays of their own, cut off from the buffers written each tick:
+        # leave them out and make them again (the DMP integrators do the same for theirs)
+        state = self.__dict__.copy()
+        for view, _ in self._READ_ONLY_VIEWS:
+            state.pop(view, None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._bind_views()
+
+    def __copy__(self):
+        raise TypeError(
+            "a shallow copy of a Follower would share its state with the original: use copy.deepcopy(follower) "
+            "(an independent follower in the same state), or model.follower() for a new one"
+        )
 
     # -- a whole stream ---------------------------------------------------------------------
     def run(self, t, states, progress=None):
@@ -671,21 +777,33 @@ class Follower:
 
         Parameters
         ----------
-        t : ndarray, shape (k,)
+        t : array-like, shape (k,)
             Tick times, seconds.
-        states : ndarray, shape (k, 7 L)
-            Leader states (NaN where missing).
+        states : array-like, shape (k, 7 L)
+            Leader states, one row per tick (NaN where missing).
         progress : callable, optional
             Called as ``progress(done, total)`` every few thousand ticks.
 
         Returns
         -------
         FollowRun
+
+        Raises
+        ------
+        InputError
+            ``t`` is not 1-D, ``states`` not 2-D with ``7 L`` columns, or their
+            lengths differ.
+
+        Notes
+        -----
+        Each row goes through :meth:`step_into` under its run-time input rules
+        (see :meth:`step`): ticks whose time does not increase or is not finite
+        are ignored (counted in ``backward_ticks``), rows with a non-finite
+        entry or a quaternion off unit are missing samples.
         """
         import time
 
-        t = np.asarray(t, dtype=float)
-        states = np.asarray(states, dtype=float)
+        t, states = self._stream_arrays(t, states)
         k = len(t)
         a, sc = self.n_followers, self.n_scalars
         out = {
@@ -743,6 +861,39 @@ class Follower:
             labels=self.labels,
             **out,
         )
+
+    def _stream_arrays(self, t, states):
+        """``t`` (k,) and ``states`` (k, 7 L) as float arrays, or a clear :class:`InputError`."""
+        try:
+            t = np.asarray(t, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(f"t must be a 1-D array of time stamps (seconds), got {repr(t)[:60]}") from None
+        try:
+            states = np.asarray(states, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(f"states must be a 2-D array of leader states, got {repr(states)[:60]}") from None
+        if t.ndim != 1:
+            raise InputError(f"t must be a 1-D array of time stamps (seconds), got shape {t.shape}")
+        size = self._state_shape[0]
+        if states.ndim != 2 or states.shape[1] != size:
+            raise InputError(
+                f"states must have shape (k, {size}): one row per tick, {self._state_rule()}; got shape {states.shape}"
+            )
+        if len(states) != len(t):
+            raise InputError(f"t has {len(t)} time stamps but states has {len(states)} rows: one row per tick")
+        return t, states
+
+
+def _time_stamp(t):
+    """A tick's time stamp as a Python float, or a clear :class:`InputError` (not one real number)."""
+    if isinstance(t, float):
+        return float(t)
+    if not isinstance(t, (bool, np.bool_)) and isinstance(t, (int, np.integer, np.floating)):
+        return float(t)
+    if isinstance(t, np.ndarray) and t.shape == () and t.dtype.kind in "iuf":
+        return float(t)
+    got = f"an array of shape {t.shape}" if isinstance(t, np.ndarray) else f"{type(t).__name__} {repr(t)[:40]}"
+    raise InputError(f"time stamp t must be one real number (seconds), got {got}")
 
 
 def nearest_progress(dmps, demo, poses, elapsed, window, backend="numpy"):

@@ -43,10 +43,12 @@ import numpy as np
 from .compiled import jit, resolve_backend
 from .dmp import DMPIntegrator
 from .follower import (
+    _INF,
     FOLLOWING,
     NU_HALTED,
     STARTING,
     Follower,
+    _time_stamp,
     speed_factor,
 )
 from .geometry import POSE_SIZE, pose_distance
@@ -373,6 +375,7 @@ class BlendFollower(Follower):
         n = model.dmps.n_demos
         self._integrators = [DMPIntegrator(model.dmps, model.settings.dmp, demo=j) for j in range(n)]
         self._w = np.zeros(n)
+        self._bind_views()
         self._target = np.zeros(n)
         self._rates = np.zeros(n)
         self._active = np.zeros(n, bool)
@@ -385,8 +388,10 @@ class BlendFollower(Follower):
 
     @property
     def weights(self):
-        """ndarray, shape (J,): the current blend weights (sum 1; a view)."""
-        return self._w
+        """ndarray, shape (J,): the current blend weights (sum 1; a read-only view)."""
+        return self._w_view
+
+    _READ_ONLY_VIEWS = Follower._READ_ONLY_VIEWS + (("_w_view", "_w"),)
 
     def reset(self):
         """Start afresh: the first demonstration's start, holding; alignment forgotten."""
@@ -408,11 +413,23 @@ class BlendFollower(Follower):
         self.dmp = self._integrators[0]
 
     def step_into(self, t, leader_state):
-        """Advance one tick; read the result from :attr:`pose`, :attr:`scalars`, :attr:`weights`."""
-        if not t > self._t:
-            self.backward_ticks += self._t > -math.inf
+        """Advance one tick; read the result from :attr:`pose`, :attr:`scalars`, :attr:`weights`.
+
+        The input rules and checks are :meth:`Follower.step_into`'s.
+        """
+        try:
+            fits = leader_state.shape == self._state_shape
+        except AttributeError:
+            fits = False
+        if not fits:
+            self._leader_array(leader_state, strict=True)  # raises, saying what is wrong
+        if t.__class__ is not float:
+            t = _time_stamp(t)
+        last = self._t
+        if not last < t < _INF:  # time did not increase, or is not finite
+            self.backward_ticks += 1
             return
-        dt = t - self._t if self._t > -math.inf else 0.0
+        dt = t - last if last > -_INF else 0.0
         if dt > self._max_gap:  # after a real gap, from rest where it stood (as Follower.step_into)
             self._rates[:] = 0.0
             self._rate = 0.0
