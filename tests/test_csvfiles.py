@@ -99,3 +99,16 @@ def test_epoch_time_stamps_give_the_same_model(tmp_path):
     for key in ma:
         if ma[key].dtype.kind == "f":
             assert np.array_equal(ma[key], mb[key]), key
+
+
+def test_follower_output_repeats_epoch_time_stamps_exactly(tmp_path):
+    from coarm.io import follower_output_columns, write_follower_output_csv
+
+    t = 1_700_000_000.123 + np.arange(5) * 0.01
+    columns = follower_output_columns(("follower",), {"follower": []})
+    numbers = np.zeros((5, len(columns) - 1))
+    numbers[:, 0] = t
+    path = tmp_path / "out.csv"
+    write_follower_output_csv(path, columns, numbers, ["a"] * 5)
+    back = np.array([float(line.split(",")[0]) for line in path.read_text().splitlines()[1:]])
+    assert np.array_equal(back, t)

@@ -129,7 +129,9 @@ def test_file_and_variable_errors(tmp_path):
         read_peeling(wrong_rows, variable="Other")
     two = tmp_path / "two.mat"
     savemat(two, {"A": _cell([_sequence(20, 9)]), "B": _cell([_sequence(20, 10)])})
-    with pytest.raises(InputError, match=r"several recordings \(A, B\); choose one with variable="):
+    with pytest.raises(
+        InputError, match=r"several recordings \(A, B\); choose one with --variable \(variable= in Python\)"
+    ):
         read_peeling(two)
     assert read_peeling(two, variable="B").labels == ["two_1"]
 

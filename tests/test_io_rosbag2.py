@@ -648,3 +648,79 @@ def test_missing_rosbags_is_one_clear_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "rosbags.rosbag2", None)
     with pytest.raises(CoarmError, match=r"needs rosbags: pip install 'coarm\[ros\]'"):
         rb._ros()
+
+
+def test_unit_tolerance_is_honoured(tmp_path):
+    ns = ORIGIN + np.arange(20) * 10_000_000
+    poses = _random_poses(20, 21)
+    short = poses.copy()
+    short[:, 3:] *= 0.99  # 1 % off unit norm
+
+    def messages(values):
+        return ("geometry_msgs/msg/PoseStamped", [(int(s), _pose_msg(int(s), p)) for s, p in zip(ns, values)])
+
+    bag = _raw_bag(tmp_path / "short", {"/leader/pose": messages(short), "/follower/pose": messages(poses)})
+    with pytest.raises(InputError, match="norm 0.99, not 1"):
+        read_rosbag2(bag)
+    demos = read_rosbag2(bag, unit_tolerance=0.02)
+    assert np.allclose(np.linalg.norm(demos[0].arms["leader"].pose[:, 3:], axis=1), 1.0)
+
+
+def test_follow_to_a_bag_checks_before_the_run(tmp_path, simple_bag, capsys):
+    from coarm import cli
+    from coarm.io import write_leader_stream_csv
+    from coarm.model import fit
+    from test_bad_input import synthetic_set
+
+    model = tmp_path / "m.npz"
+    fit(synthetic_set((40, 44))).save(model)
+    t = np.arange(40) * 0.01
+    states = _random_poses(40, 3)
+
+    def follow(*args):
+        capsys.readouterr()
+        status = cli.main(["follow", str(model), *map(str, args)])
+        return status, capsys.readouterr().err.strip().splitlines()
+
+    # the output bag is the input bag, or holds it: refused, the input untouched
+    before = sorted(os.listdir(simple_bag))
+    for out in (simple_bag, simple_bag.parent):
+        status, err = follow(simple_bag, "-o", out)
+        assert status == 1 and len(err) == 1 and "reads its input from here" in err[0], err
+    assert sorted(os.listdir(simple_bag)) == before
+    # stamps a bag cannot hold, found before the run, naming the leader file's line
+    repeated = tmp_path / "repeated.csv"
+    write_leader_stream_csv(repeated, np.r_[t[:5], t[4], t[6:]], states)
+    status, err = follow(repeated, "-o", tmp_path / "out")
+    assert status == 1 and err == [
+        f"coarm follow: error: {repeated}:7: column t: time does not increase (to the nanosecond) from the previous "
+        "tick: a bag output needs strictly increasing stamps (a .csv output keeps such ticks, repeating the "
+        "previous command)"
+    ]
+    assert not (tmp_path / "out").exists()
+    negative = tmp_path / "negative.csv"
+    write_leader_stream_csv(negative, t - 1.0, states)
+    status, err = follow(negative, "-o", tmp_path / "out")
+    assert status == 1 and "before 1970" in err[0] and not (tmp_path / "out").exists()
+    status, err = follow(repeated, "-o", tmp_path / "no" / "out")
+    assert status == 1 and "does not exist" in err[0]
+    # the CSV output keeps every tick
+    assert follow(repeated, "-o", tmp_path / "out.csv")[0] == 0
+
+
+def test_follow_reads_receive_stamps_when_asked(tmp_path, capsys):
+    from coarm import cli
+    from coarm.model import fit
+    from test_bad_input import synthetic_set
+
+    model = tmp_path / "m.npz"
+    fit(synthetic_set((40, 44))).save(model)
+    ns = ORIGIN + np.arange(30) * 10_000_000
+    msgs = [(int(s), _pose_msg(0, p)) for s, p in zip(ns, _random_poses(30, 9))]  # header.stamp left at 0
+    bag = _raw_bag(tmp_path / "nostamp", {"/leader/pose": ("geometry_msgs/msg/PoseStamped", msgs)})
+    capsys.readouterr()
+    assert cli.main(["follow", str(model), str(bag), "-o", str(tmp_path / "a.csv")]) == 1
+    assert "--stamps receive" in capsys.readouterr().err
+    assert cli.main(["follow", str(model), str(bag), "-o", str(tmp_path / "a.csv"), "--stamps", "receive"]) == 0
+    rows = (tmp_path / "a.csv").read_text().splitlines()
+    assert len(rows) == 31

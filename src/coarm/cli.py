@@ -123,6 +123,9 @@ def _fit_args(p):
     p.add_argument("--topics", help="rosbag2: ARM=/topic,ARM.CHANNEL=/topic[:joint],... (default: by name)")
     p.add_argument("--rate", type=float, help="JIGSAWS / peeling sample rate, Hz (defaults 30 / 100)")
     p.add_argument("--exclude-users", help="JIGSAWS: users left out, e.g. B,C")
+    p.add_argument("--stamps", choices=["header", "receive"],
+                   help="rosbag2: message time: header.stamp (default) or when the bag received it")  # fmt: skip
+    p.add_argument("--variable", help="peeling .mat: the variable holding the recordings (default: the one there is)")
     _add_settings(p, ("database", "recognition", "dmp", "follower"), "model settings")
 
 
@@ -141,7 +144,7 @@ def _task_from(args, default=None):
 def _read_demos(args):
     from .io import read_demonstrations
 
-    options = {"topics": args.topics, "rate": args.rate}
+    options = {"topics": args.topics, "rate": args.rate, "stamps": args.stamps, "variable": args.variable}
     if args.exclude_users:
         options["exclude_users"] = [u.strip() for u in args.exclude_users.split(",") if u.strip()]
     return read_demonstrations(args.demos, task=_task_from(args), format=args.format, **options)
@@ -179,7 +182,35 @@ def _follow_args(p):
                    help="follower commands: a .csv file, or a rosbag2 bag folder for any other name")  # fmt: skip
     p.add_argument("--format", default="auto", choices=["auto", "csv", "rosbag2"], help="leader stream format")
     p.add_argument("--topics", help="rosbag2: ARM=/topic,... for the leader arms in and the follower arms out")
+    p.add_argument("--stamps", choices=["header", "receive"],
+                   help="rosbag2 stream: message time: header.stamp (default) or its receive time")  # fmt: skip
     _add_settings(p, ("recognition", "follower"), "run-time settings (default: the model's)")
+
+
+def _check_bag_output(args, stream):
+    """Before the run: what a bag output cannot hold (its stamps are strictly increasing nanoseconds from 1970)."""
+    import numpy as np
+
+    from .errors import InputError
+
+    parent = os.path.dirname(os.path.abspath(args.output))
+    if not os.path.isdir(parent):
+        raise InputError(f"cannot write: folder {parent} does not exist", file=args.output)
+    stamps = getattr(stream, "time_origin_ns", 0) + np.round(stream.t * 1e9)
+    where = (lambda i: {"line": int(stream.lines[i]), "column": "t"}) if stream.lines is not None else (lambda i: {})
+    if len(stamps) and stamps[0] < 0:
+        raise InputError(
+            f"time {float(stream.t[0])!r} s is before 1970: a bag output cannot stamp it (write a .csv output)",
+            file=args.leader, **where(0),
+        )  # fmt: skip
+    bad = np.flatnonzero(np.diff(stamps) <= 0)
+    if len(bad):
+        i = int(bad[0]) + 1
+        raise InputError(
+            "time does not increase (to the nanosecond) from the previous tick: a bag output needs strictly "
+            "increasing stamps (a .csv output keeps such ticks, repeating the previous command)",
+            file=args.leader, **where(i),
+        )  # fmt: skip
 
 
 def _follow_run(args):
@@ -196,7 +227,11 @@ def _follow_run(args):
     model = load(args.model)
     settings = _settings_from(args, model.settings)
     check_output(args.output, inputs=[args.model, args.leader], folder=not str(args.output).lower().endswith(".csv"))
-    stream = read_leader_stream(args.leader, model.task.leaders, format=args.format, topics=args.topics)
+    stream = read_leader_stream(
+        args.leader, model.task.leaders, format=args.format, topics=args.topics, stamps=args.stamps
+    )
+    if not str(args.output).lower().endswith(".csv"):
+        _check_bag_output(args, stream)
     # in its own process the command may skip numba's BLAS probe (its kernels use none): a tenth of
     # the time of a short stream
     with without_blas_probe() if getattr(args, "own_process", False) else contextlib.nullcontext():

@@ -40,6 +40,12 @@ def check_output(path, inputs=(), folder=False):
     if folder:
         if os.path.exists(path) and not os.path.isdir(path):
             raise InputError("cannot write: exists and is not a folder", file=path)
+        # a folder output (a bag) is replaced as a whole: no input may be it or lie inside it
+        target = os.path.realpath(path)
+        for source in inputs:
+            real = os.path.realpath(os.fspath(source))
+            if real == target or real.startswith(target + os.sep):
+                raise InputError("cannot write: the command reads its input from here", file=path)
         return
     parent = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(parent):

@@ -543,8 +543,9 @@ def write_follower_output_csv(path, columns, numbers, demo_labels):
     """
     demo_at = columns.index("demo")
     n = len(columns) - 1
-    # one format template per row and each label quoted once: several times faster than a cell loop
-    before = ",".join(["%.10g"] * demo_at)
+    # one format template per row and each label quoted once: several times faster than a cell loop;
+    # the time column in full (repr): the input's stamps repeated exactly, epoch seconds included
+    before = ",".join(["%r" if c == "t" else "%.10g" for c in columns[:demo_at]])
     after = ",".join(["%.10g"] * (n - demo_at))
     quoted = {}
     with atomic_open(path, "w", newline="") as f:

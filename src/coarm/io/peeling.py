@@ -127,7 +127,9 @@ def _data_variable(path, contents, variable):
         data = [n for n in candidates if n.lower().startswith("data")]
         if len(data) != 1:
             raise InputError(
-                f"holds several recordings ({', '.join(sorted(candidates))}); choose one with variable=", file=path
+                f"holds several recordings ({', '.join(sorted(candidates))}); choose one with --variable"
+                " (variable= in Python)",
+                file=path,
             )
         return data[0], candidates[data[0]]
     return next(iter(candidates.items()))

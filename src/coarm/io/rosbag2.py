@@ -332,7 +332,7 @@ def _stamp_ns(stamp):
     return int(stamp.sec) * _NS + int(stamp.nanosec)
 
 
-def _decode(path, reader, requests, stamps):
+def _decode(path, reader, requests, stamps, unit_tolerance=UNIT_TOLERANCE):
     """Decode the requested topics: ``{topic or (topic, joint): (stamps_ns (k,), values (k, d))}``."""
     types, conns = _bag_topics(reader)
     if not conns:
@@ -373,11 +373,11 @@ def _decode(path, reader, requests, stamps):
         for r in reqs:
             key = topic if r.kind == "pose" else (topic, r.joint)
             if key not in out:
-                out[key] = _decode_topic(path, ts, r, msgtype, received, blobs, stamps)
+                out[key] = _decode_topic(path, ts, r, msgtype, received, blobs, stamps, unit_tolerance)
     return out
 
 
-def _decode_topic(path, ts, request, msgtype, received, blobs, stamps):
+def _decode_topic(path, ts, request, msgtype, received, blobs, stamps, unit_tolerance=UNIT_TOLERANCE):
     topic = request.topic
     n = len(blobs)
     stamp = np.array(received, dtype=np.int64)
@@ -416,7 +416,7 @@ def _decode_topic(path, ts, request, msgtype, received, blobs, stamps):
         )
     if request.kind == "pose":
         norm = np.linalg.norm(values[:, 3:], axis=1)
-        off = np.abs(norm - 1.0) > UNIT_TOLERANCE
+        off = np.abs(norm - 1.0) > unit_tolerance
         if off.any():
             i = int(np.flatnonzero(off)[0])
             raise InputError(
@@ -430,7 +430,10 @@ def _decode_topic(path, ts, request, msgtype, received, blobs, stamps):
     keep = np.concatenate([[True], np.diff(stamp) > 0])
     stamp, values = stamp[keep], values[keep]
     if len(stamp) == 1 and n > 1:
-        hint = " (publishers that leave header.stamp unset do this: read with stamps='receive')" if header else ""
+        hint = (
+            " (publishers that leave header.stamp unset do this: read with --stamps receive,"
+            " stamps='receive' in Python)"
+        ) if header else ""  # fmt: skip
         raise InputError(
             f"topic {topic}: all {n} messages have the same time stamp {stamp[0] / _NS:.9f} s{hint}", file=path
         )
@@ -544,7 +547,7 @@ def _check_stamps(stamps):
         raise InputError(f"stamps must be 'header' or 'receive', got {stamps!r}")
 
 
-def _read_synchronized(path, arms, tm, stamps):
+def _read_synchronized(path, arms, tm, stamps, unit_tolerance=UNIT_TOLERANCE):
     """Every channel of one bag on the first arm's pose stamps, within the common span.
 
     Returns
@@ -559,7 +562,7 @@ def _read_synchronized(path, arms, tm, stamps):
         _check_map(tm, arms, path)
         requests = [_Request(tm.arms[a], "pose", a) for a in arms]
         requests += [_Request(t, "scalar", f"{a}.{c}", j) for (a, c), (t, j) in tm.scalars.items()]
-        streams = _decode(path, reader, requests, stamps)
+        streams = _decode(path, reader, requests, stamps, unit_tolerance)
     base_t = streams[tm.arms[arms[0]]][0]
     spans = {k: (s[0][0], s[0][-1]) for k, s in streams.items()}
     lo = max(a for a, _ in spans.values())
@@ -636,7 +639,7 @@ def read_rosbag2(
     tm = topic_map(topics, arm_topics, scalar_topics)
     demos = []
     for label, bag in rosbag2_bags(path):
-        t_ns, poses, scalars = _read_synchronized(bag, task.arms, tm, stamps)
+        t_ns, poses, scalars = _read_synchronized(bag, task.arms, tm, stamps, unit_tolerance)
         arms = {a: ArmTrajectory(poses[a], {c: v for (arm, c), v in scalars.items() if arm == a}) for a in task.arms}
         t = (t_ns - t_ns[0]) / _NS
         demos.append(Demonstration(label, t, arms, source=bag))
@@ -707,7 +710,8 @@ def _atomic_bag(path):
     path = os.path.abspath(os.fspath(path))
     if path.lower().endswith(_BAG_FILES):
         raise InputError(
-            "a rosbag2 bag is a folder: give a folder name without .db3/.mcap (choose the storage with storage='mcap')",
+            "a rosbag2 bag is a folder: give a folder name without .db3/.mcap (the storage is sqlite3;"
+            " write_rosbag2(..., storage='mcap') in Python)",
             file=path,
         )
     parent = os.path.dirname(path)
