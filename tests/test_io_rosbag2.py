@@ -724,3 +724,39 @@ def test_follow_reads_receive_stamps_when_asked(tmp_path, capsys):
     assert cli.main(["follow", str(model), str(bag), "-o", str(tmp_path / "a.csv"), "--stamps", "receive"]) == 0
     rows = (tmp_path / "a.csv").read_text().splitlines()
     assert len(rows) == 31
+
+
+def test_a_bad_leader_sample_in_a_stream_bag_is_a_missing_sample(tmp_path):
+    # as in a CSV stream and in Follower.step; a demonstration bag still refuses it (above)
+    ns = ORIGIN + np.arange(20) * 10_000_000
+    poses = _random_poses(20, 13)
+    bad = poses.copy()
+    bad[7, 1] = np.nan
+    bad[11, 3:] = 0.0  # a tracker's zeros on dropout
+    bag = _raw_bag(
+        tmp_path / "stream",
+        {"/leader/pose": ("geometry_msgs/msg/PoseStamped", [(int(s), _pose_msg(int(s), p)) for s, p in zip(ns, bad)])},
+    )
+    stream = read_rosbag2_leader_stream(bag)
+    missing = ~np.isfinite(stream.states).all(axis=1)
+    assert np.flatnonzero(missing).tolist() == [7, 11]
+    assert np.allclose(stream.states[~missing], poses[~missing], atol=1e-12)
+
+
+def test_topic_keys_outside_the_task_are_refused(tmp_path, simple_bag, capsys):
+    from coarm import cli
+    from coarm.model import fit
+    from test_bad_input import synthetic_set
+
+    with pytest.raises(InputError, match=r"topics: folower=\.\.\. names arm 'folower', which is not in the task"):
+        read_rosbag2(simple_bag, topics="leader=/leader/pose,follower=/follower/pose,folower=/x")
+    model = tmp_path / "m.npz"
+    fit(synthetic_set((40, 44))).save(model)
+    cases = [("folower=/out/pose", "names arm 'folower'"),
+             ("follower.gripper=/out/jaw", "is not a channel of the model (follower.grasper)")]  # fmt: skip
+    for topics, words in cases:
+        capsys.readouterr()
+        status = cli.main(["follow", str(model), str(simple_bag), "-o", str(tmp_path / "out"), "--topics", topics])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert status == 1 and len(err) == 1 and words in err[0], err
+        assert not (tmp_path / "out").exists()

@@ -158,6 +158,7 @@ def _fit_run(args):
 
     settings = _settings_from(args)
     check_output(args.output, inputs=[args.demos])
+
     start = time.perf_counter()
     demos = _read_demos(args)
     _say("fit", f"{len(demos)} demonstrations, {demos.n_samples} samples ({time.perf_counter() - start:.1f} s)")
@@ -227,6 +228,10 @@ def _follow_run(args):
     model = load(args.model)
     settings = _settings_from(args, model.settings)
     check_output(args.output, inputs=[args.model, args.leader], folder=not str(args.output).lower().endswith(".csv"))
+    if args.topics:
+        from .io.rosbag2 import check_topic_keys
+
+        check_topic_keys(args.topics, model.task.arms, model.scalar_channels)
     stream = read_leader_stream(
         args.leader, model.task.leaders, format=args.format, topics=args.topics, stamps=args.stamps
     )

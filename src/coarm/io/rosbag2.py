@@ -332,7 +332,7 @@ def _stamp_ns(stamp):
     return int(stamp.sec) * _NS + int(stamp.nanosec)
 
 
-def _decode(path, reader, requests, stamps, unit_tolerance=UNIT_TOLERANCE):
+def _decode(path, reader, requests, stamps, unit_tolerance=UNIT_TOLERANCE, missing_ok=False):
     """Decode the requested topics: ``{topic or (topic, joint): (stamps_ns (k,), values (k, d))}``."""
     types, conns = _bag_topics(reader)
     if not conns:
@@ -373,11 +373,12 @@ def _decode(path, reader, requests, stamps, unit_tolerance=UNIT_TOLERANCE):
         for r in reqs:
             key = topic if r.kind == "pose" else (topic, r.joint)
             if key not in out:
-                out[key] = _decode_topic(path, ts, r, msgtype, received, blobs, stamps, unit_tolerance)
+                out[key] = _decode_topic(path, ts, r, msgtype, received, blobs, stamps, unit_tolerance, missing_ok)
     return out
 
 
-def _decode_topic(path, ts, request, msgtype, received, blobs, stamps, unit_tolerance=UNIT_TOLERANCE):
+def _decode_topic(path, ts, request, msgtype, received, blobs, stamps, unit_tolerance=UNIT_TOLERANCE,
+                  missing_ok=False):  # fmt: skip
     topic = request.topic
     n = len(blobs)
     stamp = np.array(received, dtype=np.int64)
@@ -405,7 +406,17 @@ def _decode_topic(path, ts, request, msgtype, received, blobs, stamps, unit_tole
             values[i, 0] = msg.data
         else:
             values[i, 0] = _joint_position(path, topic, i, msg, request)
+    if missing_ok and request.kind == "pose":
+        # a leader stream: a non-finite pose or a quaternion off unit norm is a missing sample (NaN), as
+        # in a CSV stream and in Follower.step, not a reason to refuse the whole recording
+        with np.errstate(invalid="ignore"):
+            off = ~np.isfinite(values).all(axis=1) | (
+                np.abs(np.linalg.norm(values[:, 3:], axis=1) - 1.0) > unit_tolerance
+            )
+        values[off] = np.nan
     bad = ~np.isfinite(values)
+    if missing_ok:
+        bad[:] = False
     if bad.any():
         i, c = np.argwhere(bad)[0]
         what = f"{request.key}.{POSE_CHANNELS[c]}" if request.kind == "pose" else request.key
@@ -416,7 +427,8 @@ def _decode_topic(path, ts, request, msgtype, received, blobs, stamps, unit_tole
         )
     if request.kind == "pose":
         norm = np.linalg.norm(values[:, 3:], axis=1)
-        off = np.abs(norm - 1.0) > unit_tolerance
+        with np.errstate(invalid="ignore"):
+            off = np.abs(norm - 1.0) > unit_tolerance  # NaN rows (missing samples) compare False
         if off.any():
             i = int(np.flatnonzero(off)[0])
             raise InputError(
@@ -542,12 +554,40 @@ def _check_map(tm, arms, path):
             )
 
 
+def check_topic_keys(topics, arms, channels=None):
+    """Refuse a ``--topics`` map that names an arm or a channel the task does not have (a typo is silent otherwise).
+
+    Parameters
+    ----------
+    topics : str or TopicMap or dict or None
+    arms : sequence of str
+        The task's arms.
+    channels : sequence of str, optional
+        The ``ARM.CHANNEL`` scalar channels there are (default: any channel of a known arm).
+    """
+    tm = topic_map(topics)
+    if tm is None:
+        return
+    for arm in tm.arms:
+        if arm not in arms:
+            raise InputError(f"topics: {arm}=... names arm {arm!r}, which is not in the task ({', '.join(arms)})")
+    for arm, channel in tm.scalars:
+        if arm not in arms:
+            raise InputError(
+                f"topics: {arm}.{channel}=... names arm {arm!r}, which is not in the task ({', '.join(arms)})"
+            )
+        if channels is not None and f"{arm}.{channel}" not in channels:
+            raise InputError(
+                f"topics: {arm}.{channel}=... is not a channel of the model ({', '.join(channels) or 'none'})"
+            )
+
+
 def _check_stamps(stamps):
     if stamps not in ("header", "receive"):
         raise InputError(f"stamps must be 'header' or 'receive', got {stamps!r}")
 
 
-def _read_synchronized(path, arms, tm, stamps, unit_tolerance=UNIT_TOLERANCE):
+def _read_synchronized(path, arms, tm, stamps, unit_tolerance=UNIT_TOLERANCE, missing_ok=False):
     """Every channel of one bag on the first arm's pose stamps, within the common span.
 
     Returns
@@ -562,7 +602,7 @@ def _read_synchronized(path, arms, tm, stamps, unit_tolerance=UNIT_TOLERANCE):
         _check_map(tm, arms, path)
         requests = [_Request(tm.arms[a], "pose", a) for a in arms]
         requests += [_Request(t, "scalar", f"{a}.{c}", j) for (a, c), (t, j) in tm.scalars.items()]
-        streams = _decode(path, reader, requests, stamps, unit_tolerance)
+        streams = _decode(path, reader, requests, stamps, unit_tolerance, missing_ok)
     base_t = streams[tm.arms[arms[0]]][0]
     spans = {k: (s[0][0], s[0][-1]) for k, s in streams.items()}
     lo = max(a for a, _ in spans.values())
@@ -637,6 +677,7 @@ def read_rosbag2(
     task = Task() if task is None else task
     _check_stamps(stamps)
     tm = topic_map(topics, arm_topics, scalar_topics)
+    check_topic_keys(tm, task.arms)
     demos = []
     for label, bag in rosbag2_bags(path):
         t_ns, poses, scalars = _read_synchronized(bag, task.arms, tm, stamps, unit_tolerance)
@@ -689,7 +730,7 @@ def read_rosbag2_leader_stream(path, leaders=("leader",), topics=None, arm_topic
     tm = topic_map(topics, arm_topics)
     if tm is not None:
         tm = TopicMap(tm.arms, {})
-    t_ns, poses, _ = _read_synchronized(bag, leaders, tm, stamps)
+    t_ns, poses, _ = _read_synchronized(bag, leaders, tm, stamps, missing_ok=True)
     states = np.concatenate([poses[a] for a in leaders], axis=1)
     origin = int(t_ns[0])
     return BagLeaderStream(
