@@ -112,3 +112,23 @@ def test_follower_output_repeats_epoch_time_stamps_exactly(tmp_path):
     write_follower_output_csv(path, columns, numbers, ["a"] * 5)
     back = np.array([float(line.split(",")[0]) for line in path.read_text().splitlines()[1:]])
     assert np.array_equal(back, t)
+
+
+def test_a_norm_written_at_the_tolerance_is_accepted(tmp_path):
+    # 0.999 is 1e-3 off unit, the tolerance, although its float is 1.0000000000000009e-3 away from 1
+    from coarm.scenarios import peg_transfer
+
+    path = tmp_path / "demos.csv"
+    write_demonstrations(path, peg_transfer(seed=0))
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[1].split(",")
+    for c in ("leader.qw", "leader.qx", "leader.qy", "leader.qz"):
+        cells[header.index(c)] = "0" if c != "leader.qw" else "0.999"
+    path.write_text("\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n")
+    demos = read_demonstrations(path)
+    assert np.allclose(demos[0].arms["leader"].pose[0, 3:], [1.0, 0.0, 0.0, 0.0])
+    cells[header.index("leader.qw")] = "0.9989"
+    path.write_text("\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n")
+    with pytest.raises(InputError, match="norm"):
+        read_demonstrations(path)

@@ -26,6 +26,9 @@ from .geometry import MAX_POSITION, POSE_CHANNELS, POSE_SIZE, make_sign_continuo
 
 #: Quaternions whose norm is within this of 1 are normalized; others are rejected.
 UNIT_TOLERANCE = 1e-3
+#: Slack on that comparison: a norm written as 0.999 is 1e-3 off unit, although its float's distance
+#: from 1 is 1.0000000000000009e-3.
+NORM_SLACK = 1e-12
 #: Fewest samples a demonstration may have (a DMP needs a few, a window needs w).
 MIN_SAMPLES = 10
 
@@ -346,7 +349,7 @@ def validate_demonstration(
             )  # fmt: skip
         with np.errstate(over="ignore"):  # a norm of 1e200 overflows to inf: refused below, without a warning
             norm = np.linalg.norm(pose[:, 3:], axis=1)
-        off = np.abs(norm - 1.0) > unit_tolerance
+        off = np.abs(norm - 1.0) > unit_tolerance + NORM_SLACK
         if off.any():
             i = int(np.flatnonzero(off)[0])
             raise demo._error(quaternion_norm_problem(float(norm[i]), name, unit_tolerance), i, f"{name}.qw")

@@ -57,7 +57,7 @@ import numpy as np
 
 from ._settings import SettingsBase, setting
 from .compiled import BACKENDS, jit, resolve_backend
-from .demonstrations import UNIT_TOLERANCE
+from .demonstrations import NORM_SLACK, UNIT_TOLERANCE
 from .errors import InputError
 from .geometry import MAX_POSITION, POSE_SIZE, pose_distance
 
@@ -842,7 +842,7 @@ class ObservationWindow:
             return 0
         # a handful of numbers: as Python floats, every step here is cheaper than a NumPy call
         n = state.tolist()
-        big, tol, hypot = MAX_POSITION, UNIT_TOLERANCE, math.hypot
+        big, tol, hypot = MAX_POSITION, UNIT_TOLERANCE + NORM_SLACK, math.hypot
         for i in self._pose_starts:
             # NaN, inf, no position at all, or a quaternion off unit (zero, scaled: no rotation to trust, the
             # files' rule): a missing sample. NaN fails every comparison; the norm bounds the quaternion.

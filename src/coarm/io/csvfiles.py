@@ -33,6 +33,7 @@ import numpy as np
 
 from ..demonstrations import (
     MIN_SAMPLES,
+    NORM_SLACK,
     UNIT_TOLERANCE,
     ArmTrajectory,
     Demonstration,
@@ -471,7 +472,7 @@ def read_leader_stream_csv(path, leaders=("leader",), unit_tolerance=UNIT_TOLERA
         q = states[:, 7 * a + 3 : 7 * a + 7]  # a view: normalized in place
         with np.errstate(over="ignore"):  # a norm of 1e200 overflows to inf: refused below, without a warning
             norm = np.linalg.norm(q, axis=1)
-        off = np.abs(norm - 1.0) > unit_tolerance  # False where a reading is missing (NaN)
+        off = np.abs(norm - 1.0) > unit_tolerance + NORM_SLACK  # False where a reading is missing (NaN)
         if off.any():
             i = int(np.flatnonzero(off)[0])
             why = quaternion_norm_problem(float(norm[i]), name, unit_tolerance)

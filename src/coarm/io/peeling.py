@@ -35,7 +35,15 @@ import os
 
 import numpy as np
 
-from ..demonstrations import MIN_SAMPLES, UNIT_TOLERANCE, ArmTrajectory, Demonstration, DemonstrationSet, Task
+from ..demonstrations import (
+    MIN_SAMPLES,
+    NORM_SLACK,
+    UNIT_TOLERANCE,
+    ArmTrajectory,
+    Demonstration,
+    DemonstrationSet,
+    Task,
+)
 from ..errors import InputError
 from ..geometry import quaternion_from_ros
 
@@ -249,7 +257,7 @@ def read_peeling(
             block = data[PEELING_ARMS.index(arm) * _ARM_ROWS :][:_ARM_ROWS]
             q = quaternion_from_ros(block[3:7].T)
             norm = np.linalg.norm(q, axis=1)
-            off = np.abs(norm - 1.0) > unit_tolerance
+            off = np.abs(norm - 1.0) > unit_tolerance + NORM_SLACK
             if off.any():
                 c = int(np.flatnonzero(off)[0])
                 r = PEELING_ARMS.index(arm) * _ARM_ROWS + 3

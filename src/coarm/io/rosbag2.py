@@ -49,7 +49,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..demonstrations import MIN_SAMPLES, UNIT_TOLERANCE, ArmTrajectory, Demonstration, DemonstrationSet, Task
+from ..demonstrations import (
+    MIN_SAMPLES,
+    NORM_SLACK,
+    UNIT_TOLERANCE,
+    ArmTrajectory,
+    Demonstration,
+    DemonstrationSet,
+    Task,
+)
 from ..errors import CoarmError, InputError
 from ..geometry import POSE_CHANNELS, POSE_SIZE, slerp
 from .csvfiles import LeaderStream
@@ -411,7 +419,7 @@ def _decode_topic(path, ts, request, msgtype, received, blobs, stamps, unit_tole
         # in a CSV stream and in Follower.step, not a reason to refuse the whole recording
         with np.errstate(invalid="ignore"):
             off = ~np.isfinite(values).all(axis=1) | (
-                np.abs(np.linalg.norm(values[:, 3:], axis=1) - 1.0) > unit_tolerance
+                np.abs(np.linalg.norm(values[:, 3:], axis=1) - 1.0) > unit_tolerance + NORM_SLACK
             )
         values[off] = np.nan
     bad = ~np.isfinite(values)
@@ -428,7 +436,7 @@ def _decode_topic(path, ts, request, msgtype, received, blobs, stamps, unit_tole
     if request.kind == "pose":
         norm = np.linalg.norm(values[:, 3:], axis=1)
         with np.errstate(invalid="ignore"):
-            off = np.abs(norm - 1.0) > unit_tolerance  # NaN rows (missing samples) compare False
+            off = np.abs(norm - 1.0) > unit_tolerance + NORM_SLACK  # NaN rows (missing samples) compare False
         if off.any():
             i = int(np.flatnonzero(off)[0])
             raise InputError(
