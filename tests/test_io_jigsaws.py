@@ -1,4 +1,5 @@
 import gzip
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -334,3 +335,23 @@ def test_real_data_leave_one_user_out_split_covers_every_trial():
     rest = read_jigsaws(folder, exclude_users=users[0])
     assert sorted(held_out[users[0]] + rest.labels) == sorted(everyone.labels)
     assert all(jigsaws_user(lab) == users[1] for lab in held_out[users[1]])
+
+
+def test_detection_is_not_fooled_by_a_file_sorted_first(tmp_path):
+    from coarm.io import detect_format
+
+    folder, _ = _task_folder(tmp_path)
+    trials = folder / "kinematics" / "AllGestures"
+    (trials / "A_README.txt").write_text("notes about this folder\n")
+    # the trial folder itself, without the kinematics/AllGestures/ layout above it
+    assert detect_format(trials) == "jigsaws"
+    with pytest.raises(InputError, match=r"A_README\.txt:1: column 1 \(mtm_left.x\): 'notes' is not a number"):
+        read_jigsaws(trials)
+
+
+def test_a_dangling_link_to_a_trial_is_an_error(tmp_path):
+    folder, _ = _task_folder(tmp_path)
+    trials = folder / "kinematics" / "AllGestures"
+    os.symlink(tmp_path / "gone.txt.gz", trials / "Knot_Tying_B009.txt.gz")
+    with pytest.raises(InputError, match=r"B009\.txt\.gz: is a link to .*gone\.txt\.gz, which does not exist"):
+        read_jigsaws(folder)

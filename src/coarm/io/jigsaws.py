@@ -160,11 +160,13 @@ def _is_trial_file(name):
 
 
 def _trial_files_in(folder):
-    return sorted(
-        os.path.join(folder, n)
-        for n in os.listdir(folder)
-        if _is_trial_file(n) and os.path.isfile(os.path.join(folder, n))
-    )
+    names = sorted(n for n in os.listdir(folder) if _is_trial_file(n))
+    for n in names:
+        full = os.path.join(folder, n)
+        if os.path.islink(full) and not os.path.exists(full):
+            # a trial that silently went missing would change every held-out number
+            raise InputError(f"is a link to {os.readlink(full)}, which does not exist", file=full)
+    return [os.path.join(folder, n) for n in names if os.path.isfile(os.path.join(folder, n))]
 
 
 def jigsaws_trial_files(path):
@@ -218,24 +220,31 @@ def looks_like_jigsaws(path):
     """Whether a folder looks like JIGSAWS kinematics (the format detector's probe).
 
     True for a folder holding ``kinematics/AllGestures/``, or holding ``.txt``
-    / ``.txt.gz`` files whose first (alphabetically) has 76 numbers on its
-    first non-blank line.
+    / ``.txt.gz`` files one of whose first five (alphabetically) has 76
+    numbers on its first non-blank line (a README.txt or one damaged trial
+    sorted first does not hide the others; the reader then names what is wrong).
     """
     path = os.fspath(path)
     if os.path.isdir(os.path.join(path, "kinematics", "AllGestures")):
         return True
     try:
         files = _trial_files_in(path)
-        if not files:
-            return False
-        opener = gzip.open if files[0].lower().endswith(".gz") else open
-        with opener(files[0], "rt", encoding="utf-8", errors="replace") as f:
+    except (OSError, InputError):
+        return False
+    return any(_first_row_width(f) == JIGSAWS_COLUMNS for f in files[:5])
+
+
+def _first_row_width(path):
+    """Cells on the first non-blank line of a (gzipped) text file, or None if unreadable."""
+    try:
+        opener = gzip.open if path.lower().endswith(".gz") else open
+        with opener(path, "rt", encoding="utf-8", errors="replace") as f:
             for _, line in zip(range(100), f):
                 if line.strip():
-                    return len(line.split()) == JIGSAWS_COLUMNS
+                    return len(line.split())
     except (OSError, EOFError, zlib.error):
-        return False
-    return False
+        return None
+    return None
 
 
 def _read_text(path):
