@@ -143,6 +143,19 @@ print(status, numba.np.arraymath._HAVE_BLAS, sys.modules["scipy.linalg.cython_bl
 """
 
 
+def test_without_numba_the_blas_probe_is_left_alone(monkeypatch):
+    # the branch every process without numba takes (and the one the skip below stands for): nothing
+    # in sys.modules is touched, so SciPy imports as usual, however fresh the process is
+    from coarm import compiled
+
+    monkeypatch.setattr(compiled, "_numba", None)
+    for name in ("numba.np.arraymath", compiled._BLAS_PROBE):  # as in a fresh process
+        monkeypatch.delitem(sys.modules, name, raising=False)
+    with compiled.without_blas_probe():
+        assert compiled._BLAS_PROBE not in sys.modules
+    assert compiled._BLAS_PROBE not in sys.modules
+
+
 @pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed: there is no BLAS probe to skip")
 def test_follow_skips_numbas_blas_probe_only_in_its_own_process(files, tmp_path):
     _, model, leader = files

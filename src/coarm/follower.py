@@ -359,6 +359,7 @@ class Follower:
         self.recognizer.reset()
         self.dmp.reset(0, 0.0)
         self._t = -math.inf
+        self._dt = 0.0  # the step of the last tick taken (_begin_tick)
         self._t_valid = -math.inf
         self._rate = 0.0
         self._nu = NU_HALTED
@@ -438,32 +439,10 @@ class Follower:
         otherwise; anything not an ``ndarray`` raises :class:`TypeError`: pass it
         through ``np.asarray`` or use :meth:`step`), ``t`` one real number.
         """
-        try:
-            fits = leader_state.shape == self._state_shape
-        except AttributeError:
-            fits = False
-        if not fits:
-            self._leader_array(leader_state, strict=True)  # raises, saying what is wrong
-        if t.__class__ is not float:
-            t = _time_stamp(t)
-        last = self._t
-        if not last < t < _INF:
-            # time did not increase, or is not finite (at the first tick only a NaN or -inf gets here)
-            self.backward_ticks += 1
+        rec = self._begin_tick(t, leader_state)
+        if rec is None:
             return
-        dt = t - last if last > -_INF else 0.0
-        if dt > self._max_gap:
-            # no tick at all for longer than the recognizer bridges (its window restarts too): the follower
-            # has stood at its last command all along, so it starts again from rest instead of covering the
-            # gap in one step. Shorter tick intervals are a slow stream, followed at its own time stamps.
-            self._rate = 0.0
-            self._nu = NU_HALTED
-            dt = 0.0
-            self.gap_ticks += 1
-        self._t = t
-        rec = self.recognizer.observe(t, leader_state)
-        if self.recognizer.observations.last_time == t:
-            self._t_valid = t
+        t, dt = self._t, self._dt
         dmp = self.dmp
         status = self._safety_status(rec, t)
         if status == FOLLOWING:
@@ -481,6 +460,45 @@ class Follower:
         target = self._target_rate(rec) if status == FOLLOWING else 0.0
         self._advance(dt, target, rec)
         self._read_out(dt)
+
+    def _begin_tick(self, t, leader_state):
+        """What every follower's :meth:`step_into` does first: the input checks, the time rules, the observation.
+
+        Returns the recognizer's answer for the tick, with its time in ``_t``
+        and its step in ``_dt``, or None for a tick that is ignored.
+        """
+        try:
+            fits = leader_state.shape == self._state_shape
+        except AttributeError:
+            fits = False
+        if not fits:
+            self._leader_array(leader_state, strict=True)  # raises, saying what is wrong
+        if t.__class__ is not float:
+            t = _time_stamp(t)
+        last = self._t
+        if not last < t < _INF:
+            # time did not increase, or is not finite (at the first tick only a NaN or -inf gets here)
+            self.backward_ticks += 1
+            return None
+        dt = t - last if last > -_INF else 0.0
+        if dt > self._max_gap:
+            # no tick at all for longer than the recognizer bridges (its window restarts too): the follower
+            # has stood at its last command all along, so it starts again from rest instead of covering the
+            # gap in one step. Shorter tick intervals are a slow stream, followed at its own time stamps.
+            self._rest_after_gap()
+            dt = 0.0
+            self.gap_ticks += 1
+        self._t = t
+        self._dt = dt
+        rec = self.recognizer.observe(t, leader_state)
+        if self.recognizer.observations.last_time == t:
+            self._t_valid = t
+        return rec
+
+    def _rest_after_gap(self):
+        """Start again from rest (after a gap in the stream longer than ``max_gap``)."""
+        self._rate = 0.0
+        self._nu = NU_HALTED
 
     def _leader_array(self, leader_state, strict=False):
         """``leader_state`` as a float array of shape ``(7 L,)``, or a clear error saying what is wrong.

@@ -43,12 +43,10 @@ import numpy as np
 from .compiled import jit, resolve_backend
 from .dmp import DMPIntegrator
 from .follower import (
-    _INF,
     FOLLOWING,
     NU_HALTED,
     STARTING,
     Follower,
-    _time_stamp,
     speed_factor,
 )
 from .geometry import POSE_SIZE, pose_distance
@@ -150,6 +148,8 @@ def _align_loops(y, states, offsets, n_arms, wp, wq, cost, lo, hi, best, n_obs, 
         arg_local = np.inf
         for m in range(new_hi - 1, new_lo - 1, -1):
             r = start + m
+            # recognition._row_distance written out: numba's on-disk cache checks only this file, so a
+            # compiled helper called from another module could be served stale after it changed
             c = 0.0
             for a in range(n_arms):
                 o = POSE_SIZE * a
@@ -417,30 +417,11 @@ class BlendFollower(Follower):
 
         The input rules and checks are :meth:`Follower.step_into`'s.
         """
-        try:
-            fits = leader_state.shape == self._state_shape
-        except AttributeError:
-            fits = False
-        if not fits:
-            self._leader_array(leader_state, strict=True)  # raises, saying what is wrong
-        if t.__class__ is not float:
-            t = _time_stamp(t)
-        last = self._t
-        if not last < t < _INF:  # time did not increase, or is not finite
-            self.backward_ticks += 1
+        rec = self._begin_tick(t, leader_state)
+        if rec is None:
             return
-        dt = t - last if last > -_INF else 0.0
-        if dt > self._max_gap:  # after a real gap, from rest where it stood (as Follower.step_into)
-            self._rates[:] = 0.0
-            self._rate = 0.0
-            self._nu = NU_HALTED
-            dt = 0.0
-            self.gap_ticks += 1
-        self._t = t
-        rec = self.recognizer.observe(t, leader_state)
+        t, dt = self._t, self._dt
         obs = self.recognizer.observations
-        if obs.last_time == t:
-            self._t_valid = t
         if rec.updated:
             self.aligner.update(obs.newest, obs.grid_elapsed)
             self._set_targets()
@@ -453,6 +434,10 @@ class BlendFollower(Follower):
                 self._blend_weights(dt)
             self._advance_all(dt, status == FOLLOWING)
         self._read_out(dt)
+
+    def _rest_after_gap(self):
+        self._rates[:] = 0.0
+        super()._rest_after_gap()
 
     def _set_targets(self):
         """Target weights from the alignment costs of the ``blend_demos`` best-aligned demonstrations.

@@ -730,6 +730,8 @@ _KERNEL = jit(_search_kernel)
 #: time stamps made relative to a Unix-epoch origin (~2.4e-7 s each), far below any sample period.
 GRID_TOLERANCE = 1e-6
 _INF = math.inf  # a module constant: one lookup on the per-tick path
+#: The largest distance of a leader quaternion's norm from 1 that push() takes (the files' rule and its slack).
+_UNIT_BOUND = UNIT_TOLERANCE + NORM_SLACK
 
 
 class ObservationWindow:
@@ -842,7 +844,7 @@ class ObservationWindow:
             return 0
         # a handful of numbers: as Python floats, every step here is cheaper than a NumPy call
         n = state.tolist()
-        big, tol, hypot = MAX_POSITION, UNIT_TOLERANCE + NORM_SLACK, math.hypot
+        big, tol, hypot = MAX_POSITION, _UNIT_BOUND, math.hypot
         for i in self._pose_starts:
             # NaN, inf, no position at all, or a quaternion off unit (zero, scaled: no rotation to trust, the
             # files' rule): a missing sample. NaN fails every comparison; the norm bounds the quaternion.
