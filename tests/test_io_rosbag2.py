@@ -760,3 +760,68 @@ def test_topic_keys_outside_the_task_are_refused(tmp_path, simple_bag, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert status == 1 and len(err) == 1 and words in err[0], err
         assert not (tmp_path / "out").exists()
+
+
+def test_follow_keeps_the_input_stamps_across_formats(tmp_path, capsys):
+    # a bag stream written to CSV repeats the bag's stamps (epoch seconds), not t from 0; a CSV
+    # stamped at an epoch written to a bag gets each stamp to the nanosecond (floats of 1.7e9 s
+    # would be off by up to 0.24 µs); the follower's commands are the same as from a stream
+    # stamped from zero
+    from decimal import Decimal
+
+    from coarm import cli
+    from coarm.model import fit
+    from test_bad_input import synthetic_set
+
+    model = tmp_path / "m.npz"
+    fit(synthetic_set((40, 44))).save(model)
+    n = 40
+    ns = ORIGIN + 123_456_789 + np.arange(n) * 10_000_001  # 100 Hz and a nanosecond
+    poses = _random_poses(n, 5)
+    msgs = [(int(s), _pose_msg(int(s), p)) for s, p in zip(ns, poses)]
+    bag = _raw_bag(tmp_path / "in", {"/leader/pose": ("geometry_msgs/msg/PoseStamped", msgs)})
+
+    def follow(src, out):
+        capsys.readouterr()
+        assert cli.main(["follow", str(model), str(src), "-o", str(out)]) == 0, capsys.readouterr().err
+        return out
+
+    def rows(path):
+        return [line.split(",") for line in path.read_text().splitlines()[1:]]
+
+    from_bag = rows(follow(bag, tmp_path / "from_bag.csv"))
+    assert [float(r[0]) for r in from_bag] == [float(Decimal(int(s)).scaleb(-9)) for s in ns]
+    # the same ticks as a CSV at the epoch, written with every nanosecond, and from zero
+    text = [str(Decimal(int(s)).scaleb(-9)) for s in ns]
+    zero = [str(Decimal(int(s - ns[0])).scaleb(-9)) for s in ns]
+    header = "t,leader.x,leader.y,leader.z,leader.qw,leader.qx,leader.qy,leader.qz"
+    for name, stamps in (("epoch.csv", text), ("zero.csv", zero)):
+        lines = [header] + [",".join([s, *map(repr, map(float, p))]) for s, p in zip(stamps, poses)]
+        (tmp_path / name).write_text("\n".join(lines) + "\n")
+    stream = read_leader_stream(tmp_path / "epoch.csv")
+    assert stream.time_origin_ns == int(ns[0]) and stream.t[0] == 0.0
+    assert np.array_equal(stream.stamps(), [float(s) for s in text])
+    from_epoch = rows(follow(tmp_path / "epoch.csv", tmp_path / "from_epoch.csv"))
+    from_zero = rows(follow(tmp_path / "zero.csv", tmp_path / "from_zero.csv"))
+    assert [float(r[0]) for r in from_epoch] == [float(s) for s in text]
+    assert [r[1:] for r in from_epoch] == [r[1:] for r in from_zero] == [r[1:] for r in from_bag]
+    follow(tmp_path / "epoch.csv", tmp_path / "out")
+    back = read_rosbag2_leader_stream(tmp_path / "out", topics="leader=/follower/pose")
+    assert back.time_origin_ns == int(ns[0])
+    assert np.array_equal(back.time_origin_ns + np.rint(back.t * 1e9).astype(np.int64), ns)
+
+
+def test_follow_to_a_bag_refuses_millisecond_stamps(tmp_path, capsys):
+    from coarm import cli
+    from coarm.model import fit
+    from test_bad_input import synthetic_set
+
+    model = tmp_path / "m.npz"
+    fit(synthetic_set((40, 44))).save(model)
+    stream = tmp_path / "ms.csv"
+    write_leader_stream_csv(stream, 1.7e12 + np.arange(40) * 10.0, _random_poses(40, 3))
+    capsys.readouterr()
+    assert cli.main(["follow", str(model), str(stream), "-o", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{stream}:2: column t:" in err[0] and "milliseconds" in err[0], err
+    assert not (tmp_path / "out").exists()

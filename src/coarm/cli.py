@@ -197,11 +197,18 @@ def _check_bag_output(args, stream):
     parent = os.path.dirname(os.path.abspath(args.output))
     if not os.path.isdir(parent):
         raise InputError(f"cannot write: folder {parent} does not exist", file=args.output)
-    stamps = getattr(stream, "time_origin_ns", 0) + np.round(stream.t * 1e9)
     where = (lambda i: {"line": int(stream.lines[i]), "column": "t"}) if stream.lines is not None else (lambda i: {})
+    relative = np.rint(stream.t * 1e9)
+    if len(relative) and int(stream.time_origin_ns) + float(np.max(np.abs(relative))) >= 2.0**63:
+        raise InputError(
+            f"time {float(stream.stamps()[0])!r} s is beyond what a bag stamp holds (int64 nanoseconds, year 2262): "
+            "seconds, not milliseconds? (or write a .csv output)",
+            file=args.leader, **where(0),
+        )  # fmt: skip
+    stamps = int(stream.time_origin_ns) + relative.astype(np.int64)  # integers: exact at epochs
     if len(stamps) and stamps[0] < 0:
         raise InputError(
-            f"time {float(stream.t[0])!r} s is before 1970: a bag output cannot stamp it (write a .csv output)",
+            f"time {float(stream.stamps()[0])!r} s is before 1970: a bag output cannot stamp it (write a .csv output)",
             file=args.leader, **where(0),
         )  # fmt: skip
     bad = np.flatnonzero(np.diff(stamps) <= 0)
@@ -259,13 +266,14 @@ def _follow_run(args):
     )
     labels = [model.labels[j] for j in run.demo]
     if str(args.output).lower().endswith(".csv"):
+        numbers[:, 0] = stream.stamps(run.t)  # the input's own stamps (a bag's, epoch seconds), not t from 0
         write_follower_output_csv(args.output, columns, numbers, labels)
     else:
         from .io.rosbag2 import topic_map, write_follower_output_bag
 
         write_follower_output_bag(args.output, columns, numbers, labels,
                                   topics=topic_map(args.topics) if args.topics else None,
-                                  time_origin_ns=getattr(stream, "time_origin_ns", 0))  # fmt: skip
+                                  time_origin_ns=stream.time_origin_ns)  # fmt: skip
     span = float(stream.t[-1] - stream.t[0]) if k > 1 else 0.0
     held = {FOLLOWER_STATUS[i]: int(np.sum(run.status == i)) for i in range(len(FOLLOWER_STATUS))}
     missing = int(np.sum(~np.isfinite(stream.states).all(axis=1)))

@@ -259,6 +259,38 @@ def _numbers(path, rows, lines, col_index, col_name, missing_ok=False):
 EPOCH_TIME = 1e6
 
 
+def stamp_seconds(t, time_origin_ns=0):
+    """Seconds since ``time_origin_ns`` as stamps on the source's clock: floats nearest the exact stamps.
+
+    Parameters
+    ----------
+    t : ndarray, shape (k,)
+        Seconds since the origin (finite).
+    time_origin_ns : int
+        Nanoseconds of ``t = 0``; with 0, ``t`` is returned as it is.
+
+    Returns
+    -------
+    ndarray, shape (k,)
+    """
+    t = np.asarray(t, dtype=float)
+    if not time_origin_ns:
+        return t
+    # at 1.7e9 s a float resolves 2.4e-7 s: origin + t in floats would round twice, so each stamp is an
+    # exact integer of nanoseconds first, and one correctly rounded conversion to seconds
+    origin = int(time_origin_ns)  # a Python int: a millisecond epoch (1.7e21 ns) overflows int64
+    return np.array([float(Decimal(origin + int(n)).scaleb(-9)) for n in np.rint(t * 1e9)])
+
+
+def _epoch_stamps(cells):
+    """``(origin_ns, seconds since it)`` of decimal stamps, exact to the nanosecond; None if one is unreadable."""
+    try:
+        origin = Decimal(cells[0]).quantize(Decimal("1e-9"))
+        return int(origin.scaleb(9)), np.array([float(Decimal(c) - origin) for c in cells])
+    except (InvalidOperation, ValueError):
+        return None
+
+
 def _demo_times(path, rows, lines, col_index):
     """The ``t`` column; stamps at a clock's epoch (e.g. Unix seconds) made exact relative to the first.
 
@@ -395,14 +427,20 @@ class LeaderStream:
     Attributes
     ----------
     t : ndarray, shape (k,)
-        Time stamps, seconds, in file order (not checked for monotonicity: the
-        online controller ignores ticks that go back in time and counts them).
+        Time stamps, seconds since ``time_origin_ns``, in file order (not checked
+        for monotonicity: the online controller ignores ticks that go back in time
+        and counts them).
     states : ndarray, shape (k, 7 * n_leaders)
         Leader poses side by side; a missing or non-finite cell is NaN, which the
         controller treats as a missing sample.
     leaders : tuple of str
     source : str or None
     lines : ndarray of int, shape (k,) or None
+    time_origin_ns : int
+        The stamp of ``t = 0``, integer nanoseconds: 0 where ``t`` holds the
+        stamps themselves; a bag's first stamp, or a CSV's first stamp where the
+        file is stamped at a clock's epoch (:data:`EPOCH_TIME`), so that ``t``
+        keeps its sub-microsecond steps. :meth:`stamps` gives the stamps back.
     """
 
     t: np.ndarray
@@ -410,6 +448,23 @@ class LeaderStream:
     leaders: tuple
     source: str | None = None
     lines: np.ndarray | None = None
+    time_origin_ns: int = 0
+
+    def stamps(self, t=None):
+        """The time stamps in seconds on the source's own clock (epoch seconds, say), as floats.
+
+        Parameters
+        ----------
+        t : ndarray, shape (k,), optional
+            Seconds since ``time_origin_ns`` (default: :attr:`t`).
+
+        Returns
+        -------
+        ndarray, shape (k,)
+            ``t`` itself where ``time_origin_ns`` is 0; else each stamp,
+            ``time_origin_ns + round(t * 1e9)`` nanoseconds, as the float nearest to it.
+        """
+        return stamp_seconds(self.t if t is None else t, self.time_origin_ns)
 
 
 def read_leader_stream_csv(path, leaders=("leader",), unit_tolerance=UNIT_TOLERANCE):
@@ -433,6 +488,10 @@ def read_leader_stream_csv(path, leaders=("leader",), unit_tolerance=UNIT_TOLERA
     Returns
     -------
     LeaderStream
+        ``t`` as written; in a file stamped beyond :data:`EPOCH_TIME` (Unix
+        seconds, say), seconds since the first stamp, exact to the nanosecond,
+        with that stamp as ``time_origin_ns`` (floats of 1.7e9 s would round
+        every step by up to 0.24 µs).
 
     Raises
     ------
@@ -451,6 +510,11 @@ def read_leader_stream_csv(path, leaders=("leader",), unit_tolerance=UNIT_TOLERA
         raise InputError(
             f"time stamp {float(t[bad[0]])!r} is not a finite number", file=path, line=int(lines[bad[0]]), column="t"
         )
+    origin_ns = 0
+    if np.max(np.abs(t)) > EPOCH_TIME:  # a clock's epoch: exact relative to the first stamp, as a demonstration
+        exact = _epoch_stamps([r[header.index("t")].strip() for r in rows])
+        if exact is not None:
+            origin_ns, t = exact
     blocks = []
     for name in leaders:
         _require_arm(path, header_line, arms, name, hint=f"the model's leader arm(s): {', '.join(leaders)}")
@@ -485,7 +549,7 @@ def read_leader_stream_csv(path, leaders=("leader",), unit_tolerance=UNIT_TOLERA
         # rescale only what is measurably off unit, so unit input is kept bit for bit
         rescale = np.abs(norm - 1.0) > 1e-12
         q[rescale] /= norm[rescale, None]
-    return LeaderStream(t=t, states=states, leaders=tuple(leaders), source=path, lines=lines)
+    return LeaderStream(t=t, states=states, leaders=tuple(leaders), source=path, lines=lines, time_origin_ns=origin_ns)
 
 
 def write_leader_stream_csv(path, t, states, leaders=("leader",)):

@@ -699,14 +699,10 @@ def read_rosbag2(
 class BagLeaderStream(LeaderStream):
     """A leader stream read from a bag.
 
-    Attributes
-    ----------
-    time_origin_ns : int
-        Stamp (nanoseconds since the epoch) of ``t = 0``: give it to
-        :func:`write_follower_output_bag` so the commands carry the original stamps.
+    Its ``time_origin_ns`` is the first stamp (nanoseconds since the epoch):
+    give it to :func:`write_follower_output_bag` so the commands carry the
+    original stamps (:meth:`~coarm.io.LeaderStream.stamps` gives them in seconds).
     """
-
-    time_origin_ns: int = 0
 
 
 def read_rosbag2_leader_stream(path, leaders=("leader",), topics=None, arm_topics=None, stamps="header"):
