@@ -333,7 +333,8 @@ def test_track_kernel_matches_the_numpy_reference(seed, n_demos, n_arms):
     db = build_database(states, demo, elapsed, DatabaseSettings(spread_threshold=3e-3, min_node_size=2))
     s = RecognitionSettings()
     runs = leader_runs(db, s.match_tolerance / 4.0)
-    args = (runs["node_start"], runs["node_stop"], runs["state"], runs["demo"], runs["lo"], runs["hi"], runs["speed"])
+    args = (runs["node_start"], runs["node_stop"], runs["state"], runs["demo"], runs["lo"], runs["hi"], runs["speed"],
+            runs["next"], runs["prev"])  # fmt: skip
     geometry = (db.n_arms, db.position_weight, db.orientation_weight, s.distance_weight)
     rng = np.random.default_rng(seed)
     for _ in range(5):
@@ -385,6 +386,12 @@ def _check_runs(db, runs, tolerance):
     # (arccos of the dot of two equal quaternions is up to ~3e-8 rad: 1e-9 m-equivalent)
     assert np.all(d <= tolerance + 1e-8)
     assert np.all(np.isfinite(runs["speed"])) and np.all(runs["speed"] >= 0)
+    # next / prev: each demonstration's runs in time order, as a chain
+    for d in np.unique(runs["demo"]):
+        mine = np.flatnonzero(runs["demo"] == d)
+        chain = mine[np.argsort(runs["lo"][mine])]
+        assert np.array_equal(runs["next"][chain], np.r_[chain[1:], -1])
+        assert np.array_equal(runs["prev"][chain], np.r_[-1, chain[:-1]])
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -527,3 +534,40 @@ def test_a_quaternion_off_unit_is_a_missing_observation(scale):
     near[3:7] *= 1.0 + 0.5 * UNIT_TOLERANCE  # within the files' tolerance: an observation, normalized
     assert ow.push(PERIOD, near) == 1
     assert abs(np.linalg.norm(ow.newest[3:7]) - 1.0) <= 1e-12
+
+
+def _ease_into_dwell(label, rate, shift):
+    """A leader easing (cosine profile) into a 4 s dwell while the follower works, sampled at ``rate``."""
+    from coarm import ArmTrajectory, Demonstration
+
+    t = np.arange(0.0, 10.0 + 1e-9, 1.0 / rate)
+    s = 0.5 - 0.5 * np.cos(np.pi * np.clip(t / 6.0, 0.0, 1.0))
+    w = 0.5 - 0.5 * np.cos(np.pi * np.clip((t - 5.0) / 5.0, 0.0, 1.0))
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1))
+    leader = np.concatenate([np.stack([0.2 * s, shift + 0.05 * np.sin(2 * s), 0 * s], axis=1), q], axis=1)
+    follower = np.concatenate([np.stack([0.3 + 0 * w, 0.1 * w, 0.15 * w], axis=1), q], axis=1)
+    return Demonstration(label, t, {"leader": ArmTrajectory(leader), "follower": ArmTrajectory(follower)})
+
+
+@pytest.mark.parametrize("rate", [30.0, 125.0])
+def test_tempo_into_a_dwell_at_demonstration_speed(rate):
+    # an operator at exactly demonstration speed, easing into a dwell: the tempo carried into the dwell
+    # is 1. At 30 Hz the best match among the kept nodes stalled at the edge of the dwell's node (whose
+    # mean, at the dwell pose, the search did not keep yet) for four updates, and the tempo came out
+    # 0.85: 18 mm behind in the dwell. The pose's timing follows the path across the node boundary and
+    # interpolates between runs.
+    from coarm import DemonstrationSet
+
+    demos = DemonstrationSet([_ease_into_dwell("a", rate, 0.0), _ease_into_dwell("b", rate, 0.08)])
+    model = fit(demos)
+    t = np.arange(0.0, 11.0, 0.002)
+    d = demos[0]
+    tt = np.minimum(t, d.t[-1])
+    leader = np.stack([np.interp(tt, d.t, d.arms["leader"].pose[:, i]) for i in range(7)], axis=1)
+    truth = np.stack([np.interp(tt, d.t, d.arms["follower"].pose[:, i]) for i in range(3)], axis=1)
+    run = model.follower().run(t, leader)
+    dwell = (t > 6.5) & (t < 9.5)
+    lag = tt[dwell] / d.t[-1] - run.phase[dwell]  # was up to 0.05 of the task at 30 Hz
+    assert np.all(np.abs(lag) < 0.01), (lag.min(), lag.max())
+    error = np.linalg.norm(run.states[:, :3] - truth, axis=1)
+    assert error[t > 1.0].max() < 5e-3

@@ -934,8 +934,10 @@ def leader_runs(database, tolerance):
         stands for the run, ``state`` (R, 7 L)), ``demo`` (R,), ``lo``, ``hi`` (R,)
         elapsed times of its first and last sample, ``speed`` (R,) the
         demonstrated leader's speed at its first sample (pose distance per
-        second), and ``node_start``, ``node_stop`` (N,): the runs of each
-        last-level node (empty ranges for the other nodes).
+        second), ``next``, ``prev`` (R,) the run just after and just before it
+        in time within its demonstration (-1 at either end), and
+        ``node_start``, ``node_stop`` (N,): the runs of each last-level node
+        (empty ranges for the other nodes).
     """
     db = database
     lo_node, hi_node = int(db.level_offsets[-2]), int(db.level_offsets[-1])
@@ -974,6 +976,15 @@ def leader_runs(database, tolerance):
     ids = np.arange(lo_node, hi_node)
     node_start[ids] = np.searchsorted(run_node, ids, side="left")
     node_stop[ids] = np.searchsorted(run_node, ids, side="right")
+    # each run's neighbours in time within its demonstration (runs are in node order): the pose's
+    # timing may follow the path across a node boundary the tree search has not yet crossed
+    run_demo, run_lo = db.sample_demo[first], db.sample_elapsed[first]
+    order = np.lexsort((run_lo, run_demo))
+    follows = run_demo[order[1:]] == run_demo[order[:-1]]
+    run_next = np.full(len(first), -1, np.int64)
+    run_prev = np.full(len(first), -1, np.int64)
+    run_next[order[:-1][follows]] = order[1:][follows]
+    run_prev[order[1:][follows]] = order[:-1][follows]
     return {
         "first": first.astype(np.int64),
         "demo": np.ascontiguousarray(db.sample_demo[first], dtype=np.int64),
@@ -981,6 +992,8 @@ def leader_runs(database, tolerance):
         "hi": np.ascontiguousarray(db.sample_elapsed[last], dtype=np.float64),
         "state": np.ascontiguousarray(state[first], dtype=np.float64),
         "speed": np.ascontiguousarray(speed_original[db.sample_original[first]], dtype=np.float64),
+        "next": run_next,
+        "prev": run_prev,
         "node_start": node_start,
         "node_stop": node_stop,
     }
@@ -1014,8 +1027,86 @@ def _run_starts(state, joinable, database, tolerance):
     return starts
 
 
+def _along_path_reference(r, dist, run_next, run_prev, run_state, run_lo, run_hi, y, wp, wq, pred, horizon):
+    """From run ``r`` (at pose distance ``dist``), step along its demonstration in time while a neighbour is nearer.
+
+    The best match among the kept nodes can sit at a node's edge while the
+    leader is already in the next node, whose mean (a dwell's, say) is still
+    too far for the tree search to keep: timed there, the pose would stall for
+    a few updates and bias the tempo low. Strictly nearer only, and within
+    ``horizon`` of the prediction ``pred``, so it ends.
+    """
+    while True:
+        step, step_dist = -1, dist
+        for c in (run_next[r], run_prev[r]):
+            if c >= 0 and run_hi[c] >= pred - horizon and run_lo[c] <= pred + horizon:
+                dc = float(pose_distance(run_state[c], y, wp, wq))
+                if dc < step_dist:
+                    step, step_dist = int(c), dc
+        if step < 0:
+            return int(r)
+        r, dist = step, step_dist
+
+
+def _path_time_reference(r, run_next, run_prev, run_state, run_lo, y, wp, wq):
+    """The demonstration time of pose ``y`` matched to run ``r``: interpolated towards its nearer neighbour in time.
+
+    A run's state is its first sample; the run's midpoint as the time would
+    be ahead where the leader slows (the later samples of a run are nearer
+    the next run's first), and the tempo fitted to such times too high. On
+    the segment from the run's first sample to the nearer neighbour's, with
+    distances ``a`` and ``b`` to them, the pose lies a fraction ``a / (a + b)``
+    along: exact on a straight segment at constant speed, in any metric.
+    """
+    a = float(pose_distance(run_state[r], y, wp, wq))
+    best, b = -1, math.inf
+    for c in (run_next[r], run_prev[r]):
+        if c >= 0:
+            dc = float(pose_distance(run_state[c], y, wp, wq))
+            if dc < b:
+                best, b = int(c), dc
+    if best < 0 or a + b <= 0.0:
+        return float(run_lo[r])
+    return float(run_lo[r] + a / (a + b) * (run_lo[best] - run_lo[r]))
+
+
+def _path_time(r, run_next, run_prev, run_state, run_lo, y, n_arms, wp, wq):
+    """Loop form of :func:`_path_time_reference` for the compiled kernel."""
+    a = _ROW_DISTANCE(run_state, r, y, n_arms, wp, wq)
+    best = -1
+    b = np.inf
+    for k in range(2):
+        c = run_next[r] if k == 0 else run_prev[r]
+        if c >= 0:
+            dc = _ROW_DISTANCE(run_state, c, y, n_arms, wp, wq)
+            if dc < b:
+                best = c
+                b = dc
+    if best < 0 or a + b <= 0.0:
+        return run_lo[r]
+    return run_lo[r] + a / (a + b) * (run_lo[best] - run_lo[r])
+
+
+def _along_path(r, dist, run_next, run_prev, run_state, run_lo, run_hi, y, n_arms, wp, wq, pred, horizon):
+    """Loop form of :func:`_along_path_reference` for the compiled kernel."""
+    while True:
+        step = -1
+        step_dist = dist
+        for k in range(2):
+            c = run_next[r] if k == 0 else run_prev[r]
+            if c >= 0 and run_hi[c] >= pred - horizon and run_lo[c] <= pred + horizon:
+                dc = _ROW_DISTANCE(run_state, c, y, n_arms, wp, wq)
+                if dc < step_dist:
+                    step = c
+                    step_dist = dc
+        if step < 0:
+            return r
+        r = step
+        dist = step_dist
+
+
 def _track_reference(
-    kept, kept_scores, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed,
+    kept, kept_scores, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed, run_next, run_prev,
     y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, period, sigma_f, sigma_b,
     growth, jump, tolerance, horizon, min_speed, current,
     out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
@@ -1046,10 +1137,12 @@ def _track_reference(
         head = np.ones(len(order_h), bool)
         head[1:] = demo[order_h[1:]] != demo[order_h[:-1]]
         for k in order_h[head]:
-            r = idx[k]
+            r = _along_path_reference(
+                idx[k], ds[k], run_next, run_prev, run_state, run_lo, run_hi, y, wp, wq, pred[k], horizon
+            )
             if run_speed[r] >= min_speed and run_hi[r] - run_lo[r] <= 2.0 * period:
                 spread = tolerance / run_speed[r]
-                out_time[demo[k]] = 0.5 * (run_lo[r] + run_hi[r])
+                out_time[demo[k]] = _path_time_reference(r, run_next, run_prev, run_state, run_lo, y, wp, wq)
                 out_var[demo[k]] = spread * spread + (run_hi[r] - run_lo[r] + period) ** 2 / 12.0
 
     # the tracks: continue near the prediction, or re-enter from the best track
@@ -1119,11 +1212,13 @@ def _row_distance(states, r, y, n_arms, wp, wq):
 
 
 _ROW_DISTANCE = jit(_row_distance)
+_ALONG_PATH = jit(_along_path)
+_PATH_TIME = jit(_path_time)
 
 
 def _track_kernel(
-    kept, kept_scores, n_kept, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed,
-    y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, period, sigma_f, sigma_b,
+    kept, kept_scores, n_kept, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed, run_next,
+    run_prev, y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, period, sigma_f, sigma_b,
     growth, jump, tolerance, horizon, min_speed, current,
     out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
     w_all, w_moving, select, run_dist,
@@ -1225,10 +1320,13 @@ def _track_kernel(
         if c < 0:
             out_late[d] = t_late[d]
         r = int(w_moving[d])
+        if r >= 0:
+            r = _ALONG_PATH(r, w_all[d], run_next, run_prev, run_state, run_lo, run_hi, y, n_arms, wp, wq,
+                            t_track[d] + rate * dt, horizon)  # fmt: skip
         if r >= 0 and run_speed[r] >= min_speed and run_hi[r] - run_lo[r] <= 2.0 * period:
             # the pose times the leader to about tolerance / speed where the demonstrated leader moves
             spread = tolerance / run_speed[r]
-            out_time[d] = 0.5 * (run_lo[r] + run_hi[r])
+            out_time[d] = _PATH_TIME(r, run_next, run_prev, run_state, run_lo, y, n_arms, wp, wq)
             out_var[d] = spread * spread + (run_hi[r] - run_lo[r] + period) ** 2 / 12.0
         else:
             out_time[d] = 0.0
@@ -1517,6 +1615,7 @@ class Recognizer:
         self._tempo = TempoRegression(max(int(round(s.tempo_window / self.period)), 8), s.tempo_window)
         self._args = (
             runs["node_start"], runs["node_stop"], runs["state"], runs["demo"], runs["lo"], runs["hi"], runs["speed"],
+            runs["next"], runs["prev"],
         )  # fmt: skip
         self._geometry = (db.n_arms, db.position_weight, db.orientation_weight, s.distance_weight)
         self._params = (
