@@ -965,3 +965,56 @@ def test_a_seven_vector_on_a_two_leader_model_is_refused(endoscope):
     assert n >= 2
     with pytest.raises(InputError, match=rf"shape \({7 * n},\) = .* per arm for {n} leader arms .* got shape \(7,\)"):
         f.step(0.0, np.zeros(7) + [0, 0, 0, 1, 0, 0, 0])
+
+
+_NO_COMPILE_SCRIPT = r"""
+import pickle, sys
+import numpy as np
+import coarm.dmp, coarm.follower, coarm.generalization, coarm.recognition
+from coarm.model import fit
+from coarm.scenarios import peg_transfer, standard_executions
+
+kernels = [v for m in (coarm.dmp, coarm.follower, coarm.generalization, coarm.recognition)
+           for v in vars(m).values() if hasattr(v, "signatures") and hasattr(v, "py_func")]
+mode, path = sys.argv[1], sys.argv[2]
+demos = peg_transfer(seed=0)
+e = standard_executions(demos, seed=0)["intent-change"]
+if mode == "save":
+    follower = fit(demos).follower()
+    before = [len(k.signatures) for k in kernels]
+    for i in range(len(e.t)):  # the intent change switches demonstrations on the way
+        follower.step_into(e.t[i], e.states[i])
+    after = [len(k.signatures) for k in kernels]
+    follower.reset()
+    for i in range(len(e.t) // 2):
+        follower.step_into(e.t[i], e.states[i])
+    with open(path, "wb") as f:
+        pickle.dump(follower, f)
+else:
+    with open(path, "rb") as f:
+        follower = pickle.load(f)
+    before = [len(k.signatures) for k in kernels]
+    for i in range(len(e.t) // 2, len(e.t)):
+        follower.step_into(e.t[i], e.states[i])
+    after = [len(k.signatures) for k in kernels]
+print([k.py_func.__name__ for k, a, b in zip(kernels, before, after) if a != b])
+"""
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed: nothing is compiled")
+def test_no_kernel_compiles_on_the_control_path(tmp_path):
+    # in a process of its own (in this one, other tests have compiled everything already): after
+    # model.follower(), and after unpickling a follower in a new process, no tick compiles or loads a
+    # kernel. The switch's nearest-sample search was warmed up on a read-only pose, which numba types
+    # apart from the writable one the tick passes: the first switch compiled on the control path.
+    import subprocess
+    import sys
+
+    script = tmp_path / "no_compile.py"
+    script.write_text(_NO_COMPILE_SCRIPT)
+    for mode in ("save", "load"):
+        out = subprocess.run(
+            [sys.executable, str(script), mode, str(tmp_path / "f.pkl")], capture_output=True, text=True, timeout=600
+        )
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.strip() == "[]", (mode, out.stdout)

@@ -340,8 +340,7 @@ class Follower:
             dm.sample_value[off[j] : off[j + 1], : 3 * self.n_followers].reshape(-1, self.n_followers, 3)
             for j in range(dm.n_demos)
         ]
-        if self.dmp.backend == "numba":  # compile the switch's search now, not at the first switch
-            nearest_progress(dm, 0, self.dmp.pose, 0.0, s.projection_window, "numba")
+        self._warm_up_switch()
         a, sc = self.n_followers, self.n_scalars
         self._offset = {
             "position": np.zeros((a, 3)), "velocity": np.zeros((a, 3)), "rotation": np.zeros((a, 3)),
@@ -410,7 +409,7 @@ class Follower:
         rides through them):
 
         * A tick whose time stamp does not increase, or is not finite (NaN,
-          ``inf``), is ignored: the command is repeated, nothing else changes,
+          ``inf``), is ignored: the pose is repeated with zero velocity, nothing else changes,
           and it is counted in :attr:`backward_ticks`. A non-finite time never
           becomes the latest time.
         * A leader state with a non-finite entry, or with a quaternion whose norm
@@ -479,6 +478,7 @@ class Follower:
         if not last < t < _INF:
             # time did not increase, or is not finite (at the first tick only a NaN or -inf gets here)
             self.backward_ticks += 1
+            self._velocity[:] = 0.0  # the pose is repeated, not advanced: a velocity-mode arm must not drift
             return None
         dt = t - last if last > -_INF else 0.0
         if dt > self._max_gap:
@@ -707,6 +707,7 @@ class Follower:
                 self._velocity[:, :3] += self._offset["velocity"]
                 self._velocity[:, 3:] += self._offset["spin"]
                 self._scalars += self._offset["scalars"]
+            self._limit_velocity()
             return
         # the ablation: the demonstrated pose at the leader's phase, no dynamics in between
         j = self.dmp.demo if self._status == STARTING else self.recognizer.result.demo
@@ -715,6 +716,22 @@ class Follower:
         self._pose[:, 3:] = q[0]
         self._scalars[:] = lin[0, 3 * self.n_followers :]
         self._velocity[:] = 0.0
+
+    def _limit_velocity(self):
+        """Scale the reported velocity into the limits, as the guard keeps the pose.
+
+        The rate cap bounds the pose's steps; the DMP's instantaneous velocity
+        can still be a few parts in a thousand above the limit within a tick,
+        and a downstream velocity limiter would trip on it.
+        """
+        v_max, w_max = self._limits
+        for a, v in enumerate(self._velocity.tolist()):
+            lin = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+            if v_max > 0.0 and lin > v_max:
+                self._velocity[a, :3] *= v_max / lin
+            ang = math.sqrt(v[3] * v[3] + v[4] * v[4] + v[5] * v[5])
+            if w_max > 0.0 and ang > w_max:
+                self._velocity[a, 3:] *= w_max / ang
 
     def _guard(self, dt, new):
         """Copy ``new`` (n_followers, 7) to the command, never moving faster than the velocity limits allow.
@@ -782,6 +799,21 @@ class Follower:
     def __setstate__(self, state):
         self.__dict__.update(state)
         self._bind_views()
+        if self.recognizer.backend == "numba":
+            # in a new process the kernels would compile (or load from numba's cache) on the first
+            # ticks: do it now, on a throwaway recognizer and scratch copies, leaving this state alone
+            Recognizer(self.recognizer.database, self.recognizer.period, self.recognizer.settings)
+        if self.dmp.backend == "numba":
+            self.dmp.warm_up()
+        self._warm_up_switch()
+
+    def _warm_up_switch(self):
+        """Compile the switch's nearest-sample search now (numba), not at the first switch."""
+        if self.dmp.backend == "numba":
+            # on a writable array, as the tick passes its pose buffer: numba compiles read-only
+            # arrays as another type, and the first switch would compile again on the control path
+            pose = np.array(self.dmp.pose)
+            nearest_progress(self.model.dmps, 0, pose, 0.0, self.settings.projection_window, "numba")
 
     def __copy__(self):
         raise TypeError(
