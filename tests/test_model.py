@@ -462,3 +462,26 @@ def test_demonstrations_at_different_rates_are_refused():
     # within the allowed spread (irregular or slightly different rates) it fits
     t = slow.t[0] + 1.4 * (slow.t - slow.t[0])
     fit(DemonstrationSet([demos[0], Demonstration("slow", t, slow.arms)], demos.task))
+
+
+def test_demonstrations_at_different_rates_are_refused_naming_the_file(tmp_path, capsys):
+    from coarm import cli
+    from coarm.io import write_demonstrations
+
+    demos = synthetic_set((40, 44))
+    path = tmp_path / "demos.csv"
+    write_demonstrations(path, demos)
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    rows = [line.split(",") for line in lines[1:]]
+    slow = [r for r in rows if r[header.index("demo")] == demos[1].label]
+    t0 = float(slow[0][header.index("t")])
+    for r in slow:  # the second demonstration five times as far apart
+        r[header.index("t")] = repr(t0 + 5.0 * (float(r[header.index("t")]) - t0))
+    path.write_text("\n".join([lines[0], *(",".join(r) for r in rows)]) + "\n")
+    capsys.readouterr()
+    assert cli.main(["fit", str(path), "-o", str(tmp_path / "m.npz")]) == 1
+    errors = [line for line in capsys.readouterr().err.splitlines() if "error:" in line]
+    line = 2 + [r[header.index("demo")] for r in rows].index(demos[1].label)
+    assert len(errors) == 1 and f"{path}:{line}: demonstrations sampled at different rates" in errors[0], errors
+    assert not (tmp_path / "m.npz").exists()

@@ -384,12 +384,14 @@ RATE_SPREAD = 1.5
 def _check_common_rate(demos):
     periods = np.array([np.median(np.diff(d.t)) for d in demos])
     slow, fast = int(np.argmax(periods)), int(np.argmin(periods))
+    file, line = demos[slow].where(0)
     if periods[slow] > RATE_SPREAD * periods[fast]:
         raise InputError(
             f"demonstrations sampled at different rates: {demos[slow].label!r} every {periods[slow] * 1000:.3g} ms, "
             f"{demos[fast].label!r} every {periods[fast] * 1000:.3g} ms; resample them to one rate "
-            "(the database compares windows sample by sample at one sample period)"
-        )
+            "(the database compares windows sample by sample at one sample period)",
+            file=file, line=line,
+        )  # fmt: skip
 
 
 #: Fewest samples of a demonstration :func:`fit` takes whatever the settings: a duration and a sample period
