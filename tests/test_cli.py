@@ -175,6 +175,23 @@ def test_follow_skips_numbas_blas_probe_only_in_its_own_process(files, tmp_path)
     assert found["main"] == ["0", "True", "True"]
 
 
+def test_follow_hints_at_units_when_the_leader_is_never_known(files, tmp_path, capsys):
+    # the common mistakes with one's own recordings: millimetres, or quaternions scalar last
+    _, model, leader = files
+    stream = read_leader_stream(leader)
+    mm = stream.states.copy()
+    mm[:, :3] *= 1000.0
+    last = stream.states.copy()
+    last[:, 3:] = stream.states[:, [4, 5, 6, 3]]
+    for name, states in (("mm", mm), ("last", last), ("good", stream.states)):
+        path = tmp_path / f"{name}.csv"
+        write_leader_stream_csv(path, stream.t, states)
+        status, _, err = main(capsys, "follow", model, path, "-o", tmp_path / f"{name}.out.csv")
+        assert status == 0 and len(err) == 1, err
+        hinted = "never within --unknown-distance 0.02 m of a demonstrated pose: positions in millimetres" in err[0]
+        assert hinted == (name != "good"), err
+
+
 def test_settings_options_are_applied(files, tmp_path, capsys):
     demos, _, leader = files
     model = tmp_path / "m.npz"
@@ -440,3 +457,41 @@ def test_empty_arm_names_are_refused(files, tmp_path, capsys):
     demos, _, _ = files
     status, _, err = main(capsys, "fit", demos, "-o", tmp_path / "m.npz", "--leader", "")
     assert "--leader: no arm named" in assert_error(status, err, tmp_path / "m.npz")
+
+
+def test_fit_warns_of_demonstrations_stamped_in_milliseconds(tmp_path, capsys):
+    # a model of samples 10 s apart: no stream in seconds could be followed by it
+    from coarm.io import write_demonstrations
+
+    demos = synthetic_set((40, 44))
+    path = tmp_path / "demos.csv"
+    write_demonstrations(path, demos)
+    lines = path.read_text().splitlines()
+    t_col = lines[0].split(",").index("t")
+    rows = [line.split(",") for line in lines[1:]]
+    for r in rows:
+        r[t_col] = repr(float(r[t_col]) * 1000.0)
+    path.write_text("\n".join([lines[0], *(",".join(r) for r in rows)]) + "\n")
+    status, _, err = main(capsys, "fit", path, "-o", tmp_path / "m.npz")
+    warned = [line for line in err if "warning:" in line]
+    assert status == 0 and len(warned) == 1 and f"{path}:2: demo" in warned[0] and "milliseconds" in warned[0], err
+    status, _, err = main(capsys, "fit", _plain(tmp_path), "-o", tmp_path / "p.npz")
+    assert status == 0 and not [line for line in err if "warning:" in line], err
+
+
+def _plain(tmp_path):
+    from coarm.io import write_demonstrations
+
+    path = tmp_path / "plain.csv"
+    write_demonstrations(path, synthetic_set((40, 44)))
+    return path
+
+
+def test_a_folder_of_csv_files_gets_a_hint_that_leads_somewhere(tmp_path, capsys):
+    folder = tmp_path / "perdemo"
+    folder.mkdir()
+    for name in ("a.csv", "b.csv"):
+        (folder / name).write_text("demo,t\n")
+    status, _, err = main(capsys, "fit", folder, "-o", tmp_path / "m.npz")
+    assert status == 1 and len(err) == 1 and "put every demonstration in one CSV" in err[0], err
+    assert "--format" not in err[0]

@@ -153,6 +153,8 @@ def _read_demos(args):
 def _fit_run(args):
     import time
 
+    import numpy as np
+
     from .io import check_output
     from .model import fit
 
@@ -163,6 +165,18 @@ def _fit_run(args):
     demos = _read_demos(args)
     _say("fit", f"{len(demos)} demonstrations, {demos.n_samples} samples ({time.perf_counter() - start:.1f} s)")
     model = fit(demos, settings)
+    max_gap = settings.recognition.max_gap
+    for d in demos:
+        period = float(np.median(np.diff(d.t)))
+        if period > max_gap:  # t in milliseconds, most likely: the model is of nothing a stream could follow
+            file, line = d.where(0)
+            where = f"{file}:{line}: " if file else ""
+            _say(
+                "fit",
+                f"warning: {where}demo {d.label!r} is sampled every {period:.4g} s (median), slower than the "
+                f"{max_gap:g} s a stream may leave between ticks: is t in milliseconds? t is seconds",
+            )
+            break
     model.save(args.output)
     db = model.database
     _say("fit", f"wrote {args.output}: {db.n_levels} levels, {len(db.level_nodes(-1))} last-level nodes "
@@ -293,6 +307,14 @@ def _follow_run(args):
     holding = {name: n for name, n in held.items() if name.startswith("holding") and n}
     if holding:
         notes.append("held " + ", ".join(f"{n} ticks {name[8:]}" for name, n in holding.items()))
+    known = int(np.sum(run.status == FOLLOWER_STATUS.index("following")))
+    if k and held.get("holding-unknown", 0) >= 0.9 * k and known == 0:
+        # the common mistakes of one's own recordings: every tick far from every demonstration
+        reach = follower.recognizer.settings.unknown_distance
+        notes.append(
+            f"the leader was never within --unknown-distance {reach:g} m of a demonstrated pose: "
+            "positions in millimetres, another frame, or quaternions scalar last (coarm reads w x y z)?"
+        )
     _say("follow", f"wrote {args.output}: " + "; ".join(notes))
     return 0
 

@@ -58,8 +58,14 @@ def detect_format(path):
         for name, probe in _FOLDER_PROBES:
             if probe(path):
                 return name
+        csvs = [f for f in os.listdir(path) if f.lower().endswith(".csv")]
+        hint = (
+            "; a folder of CSV files is not read: put every demonstration in one CSV (its demo column names each)"
+            if csvs
+            else "; give --format"
+        )
         raise InputError(
-            "is a folder, but not one coarm knows (a rosbag2 bag or a JIGSAWS task folder); give --format", file=path
+            f"is a folder, but not one coarm knows (a rosbag2 bag or a JIGSAWS task folder){hint}", file=path
         )
     for name, suffixes in _SUFFIXES:
         if lower.endswith(suffixes):

@@ -218,7 +218,10 @@ def _arms_in_header(header):
     return arms
 
 
-def _require_arm(path, header_line, arms, name, hint="name the arms with --leader/--follower"):
+def _require_arm(
+    path, header_line, arms, name,
+    hint="name the arms: --leader/--follower on the command line, task=coarm.Task(leaders, followers) in Python",
+):  # fmt: skip
     if name not in arms:
         present = ", ".join(sorted(arms)) or "none"
         raise InputError(

@@ -428,7 +428,7 @@ def _select(files, users, exclude_users, trials):
         if include is not None:
             asked.append(f"users {','.join(sorted(include))}")
         if exclude is not None:
-            asked.append(f"not users {','.join(sorted(exclude))}")
+            asked.append(f"users other than {','.join(sorted(exclude))}")
         if wanted is not None:
             asked.append(f"trials {','.join(sorted(wanted))}")
         raise InputError(
