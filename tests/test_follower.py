@@ -1018,3 +1018,21 @@ def test_no_kernel_compiles_on_the_control_path(tmp_path):
         )
         assert out.returncode == 0, out.stderr
         assert out.stdout.strip() == "[]", (mode, out.stdout)
+
+
+def test_the_converging_read_out_is_the_quaternion_formula(follower):
+    # the per-arm float loop that replaced NumPy temporaries, against geometry's vectorized formula
+    from coarm.geometry import quaternion_exp, quaternion_product
+
+    rng = np.random.default_rng(3)
+    f = follower
+    f.reset()
+    for scale in (1e-9, 1e-3, 0.5):
+        f._offset["position"][:] = rng.normal(0.0, scale, f._offset["position"].shape)
+        f._offset["rotation"][:] = rng.normal(0.0, scale, f._offset["rotation"].shape)
+        got = f._converged_target().copy()
+        want_p = f.dmp.position + f._offset["position"]
+        want_q = quaternion_product(quaternion_exp(0.5 * f._offset["rotation"]), f.dmp.orientation)
+        assert np.allclose(got[:, :3], want_p, rtol=0, atol=1e-15)
+        assert np.allclose(got[:, 3:], want_q, rtol=0, atol=1e-15)
+    f.reset()

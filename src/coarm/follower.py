@@ -62,7 +62,6 @@ from .geometry import (
     POSE_SIZE,
     quaternion_angle,
     quaternion_conjugate,
-    quaternion_exp,
     quaternion_log,
     quaternion_product,
     slerp,
@@ -669,19 +668,52 @@ class Follower:
         """Advance the command's offset from the DMP by ``dt`` (exact critically damped decay)."""
         w = 1.0 / self.settings.convergence_time
         c = math.exp(-w * dt)
+        wdt = w * dt
         size = 0.0
+        # a few numbers per arm: Python floats, not NumPy temporaries (this runs every tick of a
+        # convergence, seconds long), with the same operations in the same order as elementwise
         for e_key, v_key in (("position", "velocity"), ("rotation", "spin"), ("scalars", "scalar_rates")):
             e, v = self._offset[e_key], self._offset[v_key]
-            drive = v + w * e  # e(t) = (e0 + (v0 + w e0) t) exp(-w t)
-            e += drive * dt
-            e *= c
-            v -= (w * dt) * drive
-            v *= c
-            size = max(size, float(np.abs(e).max(initial=0.0)), float(np.abs(v).max(initial=0.0)) / w)
+            if not e.size:
+                continue
+            es, vs = [], []
+            for ei, vi in zip(e.ravel().tolist(), v.ravel().tolist()):
+                drive = vi + w * ei  # e(t) = (e0 + (v0 + w e0) t) exp(-w t)
+                ei = (ei + drive * dt) * c
+                vi = (vi - wdt * drive) * c
+                es.append(ei)
+                vs.append(vi)
+                size = max(size, abs(ei), abs(vi) / w)
+            e.ravel()[:] = es
+            v.ravel()[:] = vs
         if size < 1e-9:
             for value in self._offset.values():
                 value[:] = 0.0
             self._converging = False
+
+    def _converged_target(self):
+        """The DMP pose plus the decaying offset, ``exp(rotation / 2) * q_dmp``, into the command buffer.
+
+        Per arm in Python floats: NumPy's small-array temporaries cost more than the arithmetic.
+        """
+        target = self._command
+        rows = zip(self.dmp.position.tolist(), self.dmp.orientation.tolist(),
+                   self._offset["position"].tolist(), self._offset["rotation"].tolist())  # fmt: skip
+        for a, (p, q, e, r) in enumerate(rows):
+            hx, hy, hz = 0.5 * r[0], 0.5 * r[1], 0.5 * r[2]
+            angle = math.sqrt(hx * hx + hy * hy + hz * hz)
+            # sin(a)/a with its Taylor series near zero, as geometry.quaternion_exp
+            sinc = math.sin(angle) / angle if angle > 1e-6 else 1.0 - angle * angle / 6.0
+            w1, x1, y1, z1 = math.cos(angle), hx * sinc, hy * sinc, hz * sinc
+            w2, x2, y2, z2 = q
+            target[a] = (
+                p[0] + e[0], p[1] + e[1], p[2] + e[2],
+                w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+                w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+            )  # fmt: skip
+        return target
 
     def _phase_out(self):
         if self.settings.synthesis != "dmp":
@@ -694,9 +726,7 @@ class Follower:
             if self._converging:
                 if dt > 0.0:
                     self._decay_offset(dt)
-                target = self._command
-                target[:, :3] = self.dmp.position + self._offset["position"]
-                target[:, 3:] = quaternion_product(quaternion_exp(0.5 * self._offset["rotation"]), self.dmp.orientation)
+                target = self._converged_target()
             if dt > 0.0:
                 self._guard(dt, target)
             else:
