@@ -1036,3 +1036,20 @@ def test_the_converging_read_out_is_the_quaternion_formula(follower):
         assert np.allclose(got[:, :3], want_p, rtol=0, atol=1e-15)
         assert np.allclose(got[:, 3:], want_q, rtol=0, atol=1e-15)
     f.reset()
+
+
+def test_step_into_leaves_every_output_readable_without_allocating(peg, steady):
+    # a control loop on step_into reads the whole command from the follower: the same as step's
+    _, model = peg
+    _, t, states = steady
+    a, b = model.follower(), model.follower()
+    for i in range(0, len(t), 7):
+        cmd = a.step(t[i], states[i])
+        b.step_into(float(t[i]), np.ascontiguousarray(states[i]))
+        assert np.array_equal(b.pose, cmd.poses) and np.array_equal(b.velocity, cmd.velocity)
+        assert (b.demo, b.phase, b.leader_phase, b.nu, b.status) == (
+            cmd.demo, cmd.phase, cmd.leader_phase, cmd.nu, cmd.status
+        )  # fmt: skip
+    with pytest.raises(ValueError):
+        b.velocity[0, 0] = 1.0  # a read-only view
+    assert isinstance(b.demo, int) and isinstance(b.phase, float) and isinstance(b.nu, float)

@@ -806,8 +806,33 @@ class Follower:
         """ndarray, shape (n_scalars,): the last command's scalar channels (a read-only view)."""
         return self._scalars_view
 
+    @property
+    def velocity(self):
+        """ndarray, shape (n_followers, 6): the last command's velocity, m/s then rad/s (a read-only view)."""
+        return self._velocity_view
+
+    @property
+    def demo(self):
+        """int: the demonstration whose motion the last command follows (an index into ``labels``)."""
+        return int(self.dmp.demo)
+
+    @property
+    def phase(self):
+        """float: the follower's progress δ̃ in [0, 1] after the last tick."""
+        return self._phase_out()
+
+    @property
+    def leader_phase(self):
+        """float: the leader's recognized phase δ after the last tick."""
+        return float(self._leader_phase)
+
+    @property
+    def nu(self):
+        """float: the last tick's speed factor ν (``tau = tau_j nu``; 1e6 stands for halted)."""
+        return float(self._nu)
+
     #: Read-only views handed out, and the internal (writable) arrays they show.
-    _READ_ONLY_VIEWS = (("_pose_view", "_pose"), ("_scalars_view", "_scalars"))
+    _READ_ONLY_VIEWS = (("_pose_view", "_pose"), ("_scalars_view", "_scalars"), ("_velocity_view", "_velocity"))
 
     def _bind_views(self):
         """Make the read-only views of the command buffers (at construction and after a copy)."""
