@@ -93,12 +93,25 @@ def steps(run):
     return pos, ang
 
 
-def accepted_dt(t):
-    """Seconds since the last tick whose time increased (0 for an ignored tick and the first)."""
-    t = np.asarray(t, dtype=float)
-    latest = np.maximum.accumulate(t)
+def accepted_dt(t, max_gap=0.25):
+    """Seconds since the last tick taken (0 for an ignored tick, the first, and a restart of the clock).
+
+    The follower's rule, written plainly: a tick later than the latest is taken; one more than
+    ``max_gap`` behind it is a stray stamp until such ticks have advanced by more than ``max_gap``
+    on their own clock, which restarts the stream there.
+    """
     dt = np.zeros(len(t))
-    dt[1:] = np.where(t[1:] > latest[:-1], t[1:] - latest[:-1], 0.0)
+    last, first, latest = -math.inf, -math.inf, -math.inf
+    for i, x in enumerate(np.asarray(t, dtype=float).tolist()):
+        if last < x < math.inf:
+            dt[i] = x - last if last > -math.inf else 0.0
+            last, first = x, -math.inf
+        elif last - max_gap > x > -math.inf:
+            if not (first > -math.inf and latest < x):
+                first = x
+            latest = x
+            if x - first > max_gap:
+                last, first = x, -math.inf
     return dt
 
 
@@ -311,15 +324,20 @@ def test_time_going_backwards_and_repeating_is_ignored(follower, steady, clean):
         assert np.array_equal(getattr(run, name)[~ignored], getattr(clean, name)), name
 
 
-def test_a_stream_restarting_its_clock_waits_for_time_to_pass_the_last_tick(follower, steady):
+def test_a_stream_restarting_its_clock_is_taken_up_after_max_gap_of_its_new_clock(follower, steady):
+    # the clock restarts: everything after is in the past. A stray stamp in the past is ignored (above);
+    # ticks behind the stream that advance by more than max_gap on their own clock are the stream
+    # starting again: held for max_gap, then followed (it used to stay frozen for good)
     e, t, states = steady
     k = 3000
-    tt = np.concatenate([t[:k], t[:k] - 0.0005])  # the clock restarts: everything after is in the past
+    tt = np.concatenate([t[:k], t[:k] - 0.0005])
     ss = np.concatenate([states[:k], states[:k]])
     run = follower.run(tt, ss)
     check_output(run, tt)
-    assert run.backward_ticks == k
-    assert np.all(run.poses[k:] == run.poses[k - 1])
+    held = int(np.sum(tt[k:] - tt[k] <= follower.recognizer.settings.max_gap))
+    assert run.backward_ticks == held and run.gap_ticks == 1
+    assert np.all(run.poses[k : k + held] == run.poses[k - 1])
+    assert np.any(run.poses[k + held + 500 :] != run.poses[k - 1])  # it follows the new trial
 
 
 def test_quaternion_sign_flips_change_nothing(follower, steady, clean):
@@ -1053,3 +1071,28 @@ def test_step_into_leaves_every_output_readable_without_allocating(peg, steady):
     with pytest.raises(ValueError):
         b.velocity[0, 0] = 1.0  # a read-only view
     assert isinstance(b.demo, int) and isinstance(b.phase, float) and isinstance(b.nu, float)
+
+
+@pytest.mark.parametrize("generalization", ["none", "blend"])
+def test_a_new_trial_from_zero_without_reset_is_followed(peg, generalization):
+    # the clock set back by more than max_gap: the stream starts again (as after a gap), where every
+    # tick of the second trial used to be ignored, the follower frozen with its status "following"
+    demos, model = peg
+    e = simulate_operator(demos, 0, OperatorProfile(), rate=250.0)
+    fresh = model.follower(generalization=generalization).run(e.t, e.states)
+    f = model.follower(generalization=generalization)
+    for i in range(len(e.t)):
+        f.step_into(float(e.t[i]), np.ascontiguousarray(e.states[i]))
+    second = np.zeros((len(e.t), 3))
+    for i in range(len(e.t)):
+        f.step_into(float(e.t[i]), np.ascontiguousarray(e.states[i]))
+        second[i] = f.pose[0, :3]
+    held = int(np.sum(e.t - e.t[0] <= model.settings.recognition.max_gap))
+    assert f.backward_ticks == held and f.gap_ticks == 1  # held for max_gap of the new clock (a stray stamp?)
+    # the second trial is followed to the end, as a fresh follower does, after converging from where it stood
+    end = e.t >= e.t[-1] - 1.0
+    assert np.max(np.linalg.norm(second[end] - fresh.states[end, :3], axis=1)) < 2e-3
+    assert abs(f.phase - fresh.phase[-1]) < 0.01
+    # a small step back (jitter, a repeated stamp) is still ignored
+    f.step_into(float(e.t[-1]) - 0.01, np.ascontiguousarray(e.states[-1]))
+    assert f.backward_ticks == held + 1 and f.gap_ticks == 1

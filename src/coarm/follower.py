@@ -359,6 +359,7 @@ class Follower:
         self._t = -math.inf
         self._dt = 0.0  # the step of the last tick taken (_begin_tick)
         self._t_valid = -math.inf
+        self._set_back = [-math.inf, -math.inf]
         self._rate = 0.0
         self._nu = NU_HALTED
         self._status = STARTING
@@ -410,7 +411,12 @@ class Follower:
         * A tick whose time stamp does not increase, or is not finite (NaN,
           ``inf``), is ignored: the pose is repeated with zero velocity, nothing else changes,
           and it is counted in :attr:`backward_ticks`. A non-finite time never
-          becomes the latest time.
+          becomes the latest time. Ticks more than ``max_gap`` behind the latest
+          are stray stamps, ignored, until such ticks have advanced by more than
+          ``max_gap`` on their own clock: then the clock was set back (a new
+          trial from ``t = 0`` without :meth:`reset`) and the stream starts
+          again there, as after a gap (counted in :attr:`gap_ticks`): the
+          follower rests where it stands and follows the new trial from there.
         * A leader state with a non-finite entry, or with a quaternion whose norm
           is off unit by more than :data:`~coarm.demonstrations.UNIT_TOLERANCE`
           (a zero quaternion, one scaled by 0.5 or 100), is a *missing sample*:
@@ -475,10 +481,21 @@ class Follower:
             t = _time_stamp(t)
         last = self._t
         if not last < t < _INF:
-            # time did not increase, or is not finite (at the first tick only a NaN or -inf gets here)
-            self.backward_ticks += 1
-            self._velocity[:] = 0.0  # the pose is repeated, not advanced: a velocity-mode arm must not drift
-            return None
+            if not self._clock_set_back(t, last):
+                # time did not increase, or is not finite (at the first tick only a NaN or -inf gets here)
+                self.backward_ticks += 1
+                self._velocity[:] = 0.0  # the pose is repeated, not advanced: a velocity-mode arm must not drift
+                return None
+            # the clock was set back (a new trial from t = 0 without reset): the stream starts again, as
+            # after a gap, rather than every later tick being ignored
+            self.recognizer.restart_stream(t)
+            if self._t_valid > -_INF:
+                self._t_valid = t - (last - self._t_valid)  # the time since the last valid sample, kept
+            last = -_INF
+            self._rest_after_gap()
+            self.gap_ticks += 1
+        elif self._set_back[0] > -_INF:
+            self._set_back[0] = -_INF  # time moves on: ticks behind it were stray stamps
         dt = t - last if last > -_INF else 0.0
         if dt > self._max_gap:
             # no tick at all for longer than the recognizer bridges (its window restarts too): the follower
@@ -493,6 +510,24 @@ class Follower:
         if self.recognizer.observations.last_time == t:
             self._t_valid = t
         return rec
+
+    def _clock_set_back(self, t, last):
+        """Whether a tick at ``t`` behind the latest ``last`` shows the stream's clock was set back.
+
+        A tick more than ``max_gap`` in the past is a stray stamp until ticks like
+        it, each later than the one before, have advanced by more than ``max_gap``
+        on their own clock: then it is the stream that starts again.
+        """
+        if not last - self._max_gap > t > -_INF:
+            return False
+        back = self._set_back  # [first, latest] time of the run of ticks behind the stream
+        if not (back[0] > -_INF and back[1] < t):
+            back[0] = t
+        back[1] = t
+        if t - back[0] <= self._max_gap:
+            return False
+        back[0] = -_INF
+        return True
 
     def _rest_after_gap(self):
         """Start again from rest (after a gap in the stream longer than ``max_gap``)."""

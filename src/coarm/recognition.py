@@ -794,6 +794,19 @@ class ObservationWindow:
         self.grid_elapsed = -math.inf  # time of the newest grid sample - origin
         self.restarts = 0
 
+    def set_back(self, t):
+        """The clock was set back to ``t``: continue the elapsed time as after a drop-out of ``2 max_gap``.
+
+        Everything downstream works in elapsed time since the first observation,
+        which must not run backwards: the origin moves so that ``t`` comes
+        ``2 max_gap`` after the last observation, and the next one restarts the
+        window as a long drop-out does.
+        """
+        if self.last_time == -math.inf:
+            return
+        self.origin = t - (self.last_elapsed + 2.0 * self.max_gap)
+        self.last_time = self.origin + self.last_elapsed
+
     @property
     def grid_time(self):
         """float: time of the newest grid sample, seconds (``-inf`` before the first observation)."""
@@ -1632,6 +1645,15 @@ class Recognizer:
         for row in self.database.sample_state[: 2 * self.settings.window]:
             self.observe(self.observations.last_time + self.period if self.observations.count else 0.0, row)
         self.reset()
+
+    def restart_stream(self, t):
+        """The leader stream starts again at ``t``, its clock set back (a new trial from ``t = 0``, say).
+
+        As after a drop-out longer than ``max_gap``: the observation window starts
+        afresh at the next observation, the tracks and the tempo are kept (the
+        memory of the task: the new trial is recognized from where the leader is).
+        """
+        self.observations.set_back(t)
 
     def reset(self):
         """Forget the leader's history: tracks back at the start of every demonstration."""
