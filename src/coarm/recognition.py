@@ -1249,7 +1249,10 @@ def _track_kernel(
 
     Independently of that prior, ``out_time`` and ``out_var`` are what the
     leader's pose alone says about the time, for the tempo filter: the time of
-    the best-matching run within ``horizon`` of the prediction, with the variance
+    the best-matching run within ``horizon`` of the prediction (followed along
+    the demonstration while a neighbour in time is nearer, across node
+    boundaries the search has not crossed yet, and interpolated towards the
+    nearer neighbour: :func:`_along_path_reference`, :func:`_path_time_reference`), with the variance
     ``(tolerance / speed)^2`` of timing a pose known to ``tolerance`` on a leader
     moving at ``speed``, where the demonstrated leader moves at least
     ``min_speed``; elsewhere (a dwell, the slow end of a reach) the variance is
