@@ -485,3 +485,26 @@ def test_demonstrations_at_different_rates_are_refused_naming_the_file(tmp_path,
     line = 2 + [r[header.index("demo")] for r in rows].index(demos[1].label)
     assert len(errors) == 1 and f"{path}:{line}: demonstrations sampled at different rates" in errors[0], errors
     assert not (tmp_path / "m.npz").exists()
+
+
+def test_fit_warnings_name_what_looks_wrong_and_nothing_else(tmp_path):
+    from coarm.demonstrations import Demonstration
+    from coarm.model import fit_warnings
+    from coarm.scenarios import peg_transfer
+
+    assert fit_warnings(peg_transfer(seed=0)) == []
+    demos = synthetic_set((40, 44))
+    assert fit_warnings(demos) == []
+    d = demos[1]
+    mm = {name: type(arm)(arm.pose * np.r_[1000.0, 1000.0, 1000.0, 1, 1, 1, 1], arm.scalars)
+          for name, arm in d.arms.items()}  # fmt: skip
+    for arm in mm.values():
+        arm.pose[:, 3:] = d.arms["leader"].pose[:, 3:]
+    (warning,) = fit_warnings(DemonstrationSet([demos[0], Demonstration("mm", d.t, mm)], demos.task))
+    assert "demo 'mm': arm 'leader' spans 100 m: positions in millimetres?" in warning
+    t = d.t.copy()
+    t[20:] += 5.0  # five seconds missing from the recording
+    (warning,) = fit_warnings(DemonstrationSet([demos[0], Demonstration("hole", t, d.arms)], demos.task))
+    assert "demo 'hole' has a hole of 5.01 s between samples (median 0.01 s)" in warning
+    slow = DemonstrationSet([demos[0], Demonstration("ms", d.t * 1000.0, d.arms)], demos.task)
+    assert any("is sampled every 10 s (median)" in w and "milliseconds" in w for w in fit_warnings(slow))

@@ -153,10 +153,8 @@ def _read_demos(args):
 def _fit_run(args):
     import time
 
-    import numpy as np
-
     from .io import check_output
-    from .model import fit
+    from .model import fit, fit_warnings
 
     settings = _settings_from(args)
     check_output(args.output, inputs=[args.demos])
@@ -165,18 +163,8 @@ def _fit_run(args):
     demos = _read_demos(args)
     _say("fit", f"{len(demos)} demonstrations, {demos.n_samples} samples ({time.perf_counter() - start:.1f} s)")
     model = fit(demos, settings)
-    max_gap = settings.recognition.max_gap
-    for d in demos:
-        period = float(np.median(np.diff(d.t)))
-        if period > max_gap:  # t in milliseconds, most likely: the model is of nothing a stream could follow
-            file, line = d.where(0)
-            where = f"{file}:{line}: " if file else ""
-            _say(
-                "fit",
-                f"warning: {where}demo {d.label!r} is sampled every {period:.4g} s (median), slower than the "
-                f"{max_gap:g} s a stream may leave between ticks: is t in milliseconds? t is seconds",
-            )
-            break
+    for warning in fit_warnings(demos, settings):
+        _say("fit", f"warning: {warning}")
     model.save(args.output)
     db = model.database
     _say("fit", f"wrote {args.output}: {db.n_levels} levels, {len(db.level_nodes(-1))} last-level nodes "

@@ -394,6 +394,63 @@ def _check_common_rate(demos):
         )  # fmt: skip
 
 
+#: A demonstrated arm whose positions span more than this (m) was probably recorded in millimetres.
+WORKSPACE_SPAN = 5.0
+#: A step between samples this many times a demonstration's median period is a hole in the recording.
+HOLE_FACTOR = 10.0
+
+
+def fit_warnings(demos, settings=None):
+    """What looks wrong in demonstrations that :func:`fit` accepts: one sentence each, worst first.
+
+    ``coarm fit`` prints them; the model is fitted either way (each can be
+    meant). Checked: a median sample period longer than the ``max_gap`` a
+    leader stream may leave between ticks (``t`` in milliseconds?), an arm's
+    positions spanning more than :data:`WORKSPACE_SPAN` (millimetres?), and a
+    step between samples of more than :data:`HOLE_FACTOR` median periods and
+    ``max_gap`` (a hole in the recording, which the fit bridges in a straight line).
+
+    Parameters
+    ----------
+    demos : DemonstrationSet
+    settings : Settings, optional
+
+    Returns
+    -------
+    list of str
+        Each prefixed with ``file:line:`` where the demonstration came from a file.
+    """
+    settings = Settings() if settings is None else settings
+    max_gap = settings.recognition.max_gap
+    found = {}  # kind -> [the first demonstration's sentence, how many demonstrations]
+
+    def note(kind, sentence):
+        found.setdefault(kind, [sentence, 0])[1] += 1
+
+    def at(d, i):
+        file, line = d.where(i)
+        return f"{file}:{line}: " if file is not None and line is not None else (f"{file}: " if file else "")
+
+    for d in demos:
+        steps = np.diff(d.t)
+        period = float(np.median(steps))
+        if period > max_gap:
+            note("slow", f"{at(d, 0)}demo {d.label!r} is sampled every {period:.4g} s (median), slower than "
+                 f"the {max_gap:g} s a stream may leave between ticks: is t in milliseconds? t is seconds")  # fmt: skip
+            continue
+        spans = {name: float(np.max(np.ptp(d.arms[name].position, axis=0))) for name in demos.task.arms}
+        name = max(spans, key=spans.get)
+        if spans[name] > WORKSPACE_SPAN:
+            note("span", f"{at(d, 0)}demo {d.label!r}: arm {name!r} spans {spans[name]:.4g} m: positions in "
+                 "millimetres? they are metres")  # fmt: skip
+        i = int(np.argmax(steps))
+        if steps[i] > max(HOLE_FACTOR * period, max_gap):
+            note("hole", f"{at(d, i + 1)}demo {d.label!r} has a hole of {steps[i]:.4g} s between samples (median "
+                 f"{period:.3g} s): the fit bridges it in a straight line")  # fmt: skip
+    return [sentence + (f" (and {n - 1} more demonstration{'s' if n > 2 else ''})" if n > 1 else "")
+            for sentence, n in found.values()]  # fmt: skip
+
+
 #: Fewest samples of a demonstration :func:`fit` takes whatever the settings: a duration and a sample period
 #: need two. The recognition window needs more (:func:`fit_min_samples`).
 FIT_MIN_SAMPLES = 2
