@@ -508,3 +508,13 @@ def test_fit_warnings_name_what_looks_wrong_and_nothing_else(tmp_path):
     assert "demo 'hole' has a hole of 5.01 s between samples (median 0.01 s)" in warning
     slow = DemonstrationSet([demos[0], Demonstration("ms", d.t * 1000.0, d.arms)], demos.task)
     assert any("is sampled every 10 s (median)" in w and "milliseconds" in w for w in fit_warnings(slow))
+
+
+def test_fits_run_blas_on_one_thread():
+    # OpenBLAS threads waiting on each other beside another busy process made a fit 10x slower
+    threadpoolctl = pytest.importorskip("threadpoolctl", reason="threadpoolctl is not installed (coarm[fast])")
+    from coarm.model import one_blas_thread
+
+    with one_blas_thread():
+        blas = [p for p in threadpoolctl.threadpool_info() if p["user_api"] == "blas"]
+        assert blas and all(p["num_threads"] == 1 for p in blas)

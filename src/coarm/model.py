@@ -11,6 +11,7 @@ settings.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -394,6 +395,22 @@ def _check_common_rate(demos):
         )  # fmt: skip
 
 
+def one_blas_thread():
+    """A context in which BLAS and LAPACK run on one thread (with threadpoolctl installed; else nothing).
+
+    The fit's linear algebra is many small banded solves: threads buy nothing
+    there, and where another process keeps the cores busy OpenBLAS's threads
+    wait on each other. A JIGSAWS fit took 2.1 s on an idle machine and 23 s
+    beside one matrix-multiplying process; on one thread 3.5 s.
+    ``pip install 'coarm[fast]'`` installs threadpoolctl.
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # an optional extra
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 #: A demonstrated arm whose positions span more than this (m) was probably recorded in millimetres.
 WORKSPACE_SPAN = 5.0
 #: A step between samples this many times a demonstration's median period is a hole in the recording.
@@ -525,8 +542,9 @@ def fit(demos, settings=None):
                 line=line,
             )
     _check_common_rate(demos)
-    database = database_from_demonstrations(demos, settings.database)
-    dmps = fit_follower_dmps(demos, settings.dmp)
+    with one_blas_thread():
+        database = database_from_demonstrations(demos, settings.database)
+        dmps = fit_follower_dmps(demos, settings.dmp)
     return Model(demos.task, demos.labels, demos.sample_period, database, dmps, settings)
 
 
