@@ -243,3 +243,31 @@ def test_score_run_of_another_execution(demos, model):
     )
     with pytest.raises(InputError, match="score it against the set it was simulated from"):
         score_run(relabelled, ex["steady"], run)
+
+
+def test_step_refuses_complex_and_text_leader_states(demos):
+    # a complex pose lost its imaginary part with only a ComplexWarning
+    model = coarm.fit(demos)
+    f = model.follower()
+    pose = demos[0].arms["leader"].pose[0]
+    for bad in (pose.astype(complex) + 1j, pose.astype(str), pose > 0):
+        with pytest.raises(InputError, match="must be real numbers"):
+            f.step(0.0, bad)
+        with pytest.raises(InputError, match="must be real numbers"):
+            f.step_into(0.0, bad)
+    f.step(0.0, pose.astype(np.float32))  # any real dtype is fine
+    f.step(0.002, list(pose))
+
+
+def test_a_leader_arm_name_given_as_a_string_is_one_arm(tmp_path):
+    from coarm.io import read_leader_stream, write_leader_stream_csv
+
+    path = tmp_path / "s.csv"
+    write_leader_stream_csv(path, np.arange(5) * 0.01, np.tile([0, 0, 0, 1.0, 0, 0, 0], (5, 1)))
+    assert read_leader_stream(path, leaders="leader").leaders == ("leader",)
+    with pytest.raises(InputError, match="arm 'l'|no columns for arm"):
+        read_leader_stream(path, leaders="leader,other")
+
+
+def test_dir_shows_the_lazy_entry_points():
+    assert {"fit", "load", "Model", "Settings", "Follower"} <= set(dir(coarm))

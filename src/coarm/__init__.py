@@ -26,6 +26,11 @@ def __getattr__(name):
     raise AttributeError(f"module 'coarm' has no attribute {name!r}")
 
 
+def __dir__():
+    # the lazy names too: tab completion and help(coarm) show the main entry points
+    return sorted(set(globals()) | set(__all__))
+
+
 __all__ = [
     "ArmTrajectory",
     "CoarmError",

@@ -96,6 +96,17 @@ def _check_count(value, what, low):
     return int(value)
 
 
+def arm_names(value):
+    """Arm names as a tuple: a sequence of names, or one string listing them comma-separated.
+
+    Raises
+    ------
+    InputError
+        An empty or malformed name.
+    """
+    return _names(value)
+
+
 def _names(value):
     if isinstance(value, str):
         value = [v.strip() for v in value.split(",")]

@@ -472,7 +472,7 @@ class Follower:
         and its step in ``_dt``, or None for a tick that is ignored.
         """
         try:
-            fits = leader_state.shape == self._state_shape
+            fits = leader_state.shape == self._state_shape and leader_state.dtype.kind in "fiu"
         except AttributeError:
             fits = False
         if not fits:
@@ -545,7 +545,15 @@ class Follower:
                 f"{type(leader_state).__name__}: pass np.asarray(state, dtype=float), or use Follower.step"
             )
         try:
-            state = np.asarray(leader_state, dtype=float)
+            raw = np.asarray(leader_state)
+        except (TypeError, ValueError):
+            raw = None
+        if raw is not None and raw.shape == self._state_shape and raw.dtype.kind not in "fiu":
+            # complex numbers would lose their imaginary part with only a warning; text, objects and
+            # booleans are no poses either
+            raise InputError(f"leader state must be real numbers (float), got an array of {raw.dtype}")
+        try:
+            state = np.asarray(raw, dtype=float) if raw is not None else None
         except (TypeError, ValueError):
             state = None
         if leader_state is None or state is None or state.shape != self._state_shape:

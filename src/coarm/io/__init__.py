@@ -9,6 +9,7 @@ from __future__ import annotations
 import inspect
 import os
 
+from ..demonstrations import arm_names
 from ..errors import InputError
 from . import jigsaws, peeling, rosbag2
 from .atomic import atomic_open, atomic_path, check_output, output_folder
@@ -140,7 +141,8 @@ def read_leader_stream(path, leaders=("leader",), format="auto", **options):
     Parameters
     ----------
     path : str or os.PathLike
-    leaders : sequence of str
+    leaders : sequence of str, or str
+        Leader arm names, as in the model (a string may list several, comma-separated).
         Leader arm names, as in the model.
     format : str
         ``"auto"`` or a key of :data:`LEADER_STREAM_READERS`.
@@ -151,6 +153,7 @@ def read_leader_stream(path, leaders=("leader",), format="auto", **options):
     -------
     LeaderStream
     """
+    leaders = arm_names(leaders)  # "leader" is one arm, not six letters
     if format == "auto" and os.path.isdir(path) and not rosbag2.looks_like_rosbag2(path):
         raise InputError("is a folder, not a rosbag2 bag: a leader stream is a CSV file or a bag", file=os.fspath(path))
     fmt = detect_format(path) if format == "auto" else format

@@ -39,6 +39,7 @@ from ..demonstrations import (
     Demonstration,
     DemonstrationSet,
     Task,
+    arm_names,
     channel_name_problem,
     quaternion_norm_problem,
 )
@@ -501,6 +502,7 @@ def read_leader_stream_csv(path, leaders=("leader",), unit_tolerance=UNIT_TOLERA
     InputError
     """
     path = os.fspath(path)
+    leaders = arm_names(leaders)
     header, header_line, rows, lines = _rows(path, _read_text(path))
     if "t" not in header:
         raise InputError("missing column", file=path, line=header_line, column="t")

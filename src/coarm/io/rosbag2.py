@@ -57,6 +57,7 @@ from ..demonstrations import (
     Demonstration,
     DemonstrationSet,
     Task,
+    arm_names,
 )
 from ..errors import CoarmError, InputError
 from ..geometry import POSE_CHANNELS, POSE_SIZE, slerp
@@ -726,7 +727,7 @@ def read_rosbag2_leader_stream(path, leaders=("leader",), topics=None, arm_topic
         stamps within the span every leader topic covers.
     """
     _check_stamps(stamps)
-    leaders = tuple(leaders)
+    leaders = arm_names(leaders)
     bags = rosbag2_bags(path)
     if len(bags) != 1:
         raise InputError(f"holds {len(bags)} bags; a leader stream is one bag", file=os.fspath(path))
