@@ -495,3 +495,22 @@ def test_a_folder_of_csv_files_gets_a_hint_that_leads_somewhere(tmp_path, capsys
     status, _, err = main(capsys, "fit", folder, "-o", tmp_path / "m.npz")
     assert status == 1 and len(err) == 1 and "put every demonstration in one CSV" in err[0], err
     assert "--format" not in err[0]
+
+
+def test_an_option_the_command_does_not_take_gets_its_usage_and_why(files, tmp_path, capsys):
+    _, model, leader = files
+    for extra, words in ((["--spread-threshold", "0.002"], "--spread-threshold: fixed when the model is fitted"),
+                         (["--bogus", "1"], "unrecognized arguments: --bogus 1")):  # fmt: skip
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as e:
+            cli.main(["follow", str(model), str(leader), "-o", str(tmp_path / "o.csv"), *extra])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and "usage: coarm follow" in err and f"coarm follow: error: {words}" in err, err
+    assert not (tmp_path / "o.csv").exists()
+
+
+def test_yes_no_settings_show_their_defaults_as_yes_or_no(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["follow", "--help"])
+    out = capsys.readouterr().out
+    assert "(default yes)" in out and "(default True)" not in out

@@ -57,7 +57,8 @@ def _add_settings(p, sections, title):
         f = next(x for x in dataclasses.fields(kinds[section]) if x.name == name)
         meta = f.metadata
         unit = f" [{meta['unit']}]" if meta.get("unit") else ""
-        text = f"{meta.get('help', '')}{unit} (default {f.default})"
+        shown = ("yes" if f.default else "no") if isinstance(f.default, bool) else f.default
+        text = f"{meta.get('help', '')}{unit} (default {shown})"
         dest = f"setting__{section}__{name}"
         if isinstance(f.default, bool):
             group.add_argument(flag, dest=dest, type=_boolean, metavar="yes|no", help=text)
@@ -554,10 +555,22 @@ def build_parser():
     parser.add_argument("--version", action="version", version=f"coarm {__version__}")
     parser.add_argument("--debug", action="store_true", help="show a traceback on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser.commands = {}
     for name, (help_text, add_arguments, _) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         add_arguments(p)
+        parser.commands[name] = p
     return parser
+
+
+def _unknown_options(parser, command, extra):
+    """Options the command does not take: its own usage line and why (argparse's names the top level)."""
+    sub = parser.commands[command]
+    flags = {flag for flag in (x.split("=", 1)[0] for x in extra) if flag.startswith("--")}
+    fixed = sorted(flags & set(_setting_flags(("database", "dmp")).values()))
+    if fixed and command != "fit":
+        sub.error(f"{', '.join(fixed)}: fixed when the model is fitted (give it to coarm fit)")
+    sub.error(f"unrecognized arguments: {' '.join(extra)}")
 
 
 def main(argv=None, own_process=False):
@@ -573,7 +586,11 @@ def main(argv=None, own_process=False):
         process-wide state for speed (see :func:`coarm.compiled.without_blas_probe`).
     """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        if args.command is None:
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
+        _unknown_options(parser, args.command, extra)
     args.own_process = bool(own_process)
     if args.command is None:
         parser.print_help()

@@ -140,7 +140,12 @@ class RecognitionSettings(SettingsBase):
         low_open=True,
     )  # fmt: skip
     max_gap: float = setting(
-        0.25, "longest gap between valid leader samples bridged by interpolation", unit="s", low=0.0, low_open=True
+        0.25,
+        "longest gap between valid leader samples bridged by interpolation; a stream must tick at least "
+        "this often, and ticks this far behind the latest are stray stamps until they run on this long",
+        unit="s",
+        low=0.0,
+        low_open=True,
     )
 
 
