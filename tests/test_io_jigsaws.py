@@ -134,7 +134,10 @@ def test_users_exclude_users_and_trials_select(tmp_path):
     # a letter with no trials is refused, even beside good ones: a typo must not select or exclude nothing
     for option in ({"users": "Z"}, {"users": "B,Z"}, {"exclude_users": "Z"}):
         name = next(iter(option))
-        with pytest.raises(InputError, match=rf"{name}: no trials of user\(s\) Z here \(users present: B, C, D\)"):
+        flag = "--" + name.replace("_", "-")
+        with pytest.raises(
+            InputError, match=rf"{name} \({flag}\): no trials of user\(s\) Z here \(users present: B, C, D\)"
+        ):
             read_jigsaws(task_folder, **option)
     with pytest.raises(InputError, match="no trial 'Knot_Tying_B009'"):
         read_jigsaws(task_folder, trials="Knot_Tying_B009")

@@ -549,9 +549,9 @@ def test_leader_stream_needs_one_bag(tmp_path, simple_bag):
 def test_reader_options_are_checked_at_the_entry_point(tmp_path, simple_bag):
     csv = tmp_path / "leader.csv"
     write_leader_stream_csv(csv, np.arange(3) * 0.1, _random_poses(3, 0))
-    with pytest.raises(InputError, match="option 'topics' does not apply to format 'csv'"):
+    with pytest.raises(InputError, match=r"option 'topics' \(--topics\) does not apply to format 'csv'"):
         read_leader_stream(csv, topics="leader=/a")
-    with pytest.raises(InputError, match="option 'users' does not apply to format 'rosbag2'"):
+    with pytest.raises(InputError, match=r"option 'users' \(--users\) does not apply to format 'rosbag2'"):
         read_demonstrations(simple_bag, users="B")
     # an option left at None is not given: a command line may pass all of its options to any reader
     assert read_leader_stream(csv, topics=None).states.shape == (3, 7)

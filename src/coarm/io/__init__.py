@@ -100,7 +100,8 @@ def _call(reader, fmt, path, *args, **options):
         if unknown:
             known = [n for n, p in params.items() if p.default is not p.empty and n != "task"]
             raise InputError(
-                f"option {unknown[0]!r} does not apply to format {fmt!r} (its options: {', '.join(known)})",
+                f"option {unknown[0]!r} (--{unknown[0].replace('_', '-')}) does not apply to format {fmt!r} "
+                f"(its options: {', '.join(known)})",
                 file=path,
             )
     return reader(path, *args, **options)

@@ -404,8 +404,9 @@ def _select(files, users, exclude_users, trials):
             unknown = sorted((given or set()) - present)
             if unknown:
                 # a mistyped letter would otherwise silently select or exclude nothing
+                flag = "--" + name.replace("_", "-")  # as the command line spells it
                 raise InputError(
-                    f"{name}: no trials of user(s) {', '.join(unknown)} here"
+                    f"{name} ({flag}): no trials of user(s) {', '.join(unknown)} here"
                     f" (users present: {', '.join(sorted(present))})",
                     file=os.path.dirname(files[0]) or ".",
                 )
