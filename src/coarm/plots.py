@@ -499,6 +499,15 @@ def _recognized_timeline(ax, demos, execution, run, colors, distinct=None, title
     title += f"{100 * correct[active].mean():.0f} % of the ticks" if active.any() else "no tick"
     if distinct is not None and (active & distinct).any():
         title += f", {100 * correct[active & distinct].mean():.0f} % where the demos are distinguishable"
+        if execution.switching.any():
+            # the metrics leave out the 2.5 s after a change of intent (score_run): say both, so the
+            # figure and the report agree
+            t_switch = float(t[np.argmax(execution.switching)])
+            scored = active & distinct & ~((t >= t_switch) & (t < t_switch + 2.5))
+            if scored.any():
+                title += (
+                    f"\n({100 * correct[scored].mean():.0f} % outside the 2.5 s after the change, as the metrics count)"
+                )
     ax.set_title(title, fontsize=11, loc="left")
     _legend_right(ax, handles)
 
