@@ -592,8 +592,9 @@ def plot_speed_adaptation(
 
     ax = axes[0]
     ax.plot(t, execution.phase, color="k", lw=0.8, label="true phase")
-    ax.plot(t, run.leader_phase, color=OBSERVED_COLOR, lw=1.4, label="leader phase δ (recognized)")
-    ax.plot(t, run.phase, color=FOLLOWER_COLOR, lw=1.4, label="follower progress δ̃")
+    # δ̃ follows δ within a fraction of a percent: δ is drawn wider, underneath, so both show
+    ax.plot(t, run.leader_phase, color=OBSERVED_COLOR, lw=3.2, alpha=0.6, label="leader phase δ (recognized)")
+    ax.plot(t, run.phase, color=FOLLOWER_COLOR, lw=1.2, label="follower progress δ̃")
     if no_adaptation is not None:
         ax.plot(t, no_adaptation.phase, color=NO_ADAPTATION_COLOR, lw=1.3, ls="--", label="δ̃ without speed adaptation")
     ax.set_ylabel("phase")
