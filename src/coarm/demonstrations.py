@@ -387,6 +387,9 @@ def validate_demonstration(
 class DemonstrationSet:
     """A validated, labelled set of demonstrations of one task.
 
+    A sequence: ``len(demos)``, ``demos[i]`` (an index, negative ones too),
+    ``for d in demos``; ``demos.labels`` and ``demos.task`` describe it.
+
     Parameters
     ----------
     demonstrations : sequence of Demonstration

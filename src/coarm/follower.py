@@ -225,7 +225,11 @@ class FollowRun:
     scalars : ndarray, shape (k, n_scalars)
     velocity : ndarray, shape (k, n_followers, 6)
     demo : ndarray of int, shape (k,)
-    phase, leader_phase, nu, rate : ndarray, shape (k,)
+    phase, leader_phase, nu : ndarray, shape (k,)
+        The follower's progress δ̃, the recognized leader phase δ, the speed factor ν.
+    rate : ndarray, shape (k,)
+        The rate the DMP phase advanced at, demonstration seconds per second
+        (``1 / nu``; 0 while halted): the operator's tempo with the speed law applied.
     status : ndarray of int8, shape (k,)
         Index into :data:`FOLLOWER_STATUS`.
     recognized : ndarray of bool, shape (k,)
