@@ -352,7 +352,7 @@ def _evaluate_args(p):
     p.add_argument("--json", metavar="PATH", help="also write every number as JSON")
     p.add_argument("--plots", metavar="DIR", help="also write comparison figures to this folder")
     p.add_argument("--quick", action="store_true", help="three executions, no HMM baseline (seconds, for CI)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the built-in demonstrations and operators")
+    p.add_argument("--seed", type=int, default=0, help="seed of the built-in demonstrations and operators (default 0)")
     p.add_argument(
         "--jigsaws",
         metavar="DIR",
@@ -431,8 +431,10 @@ COMMANDS["evaluate"] = (
 
 
 def _demo_args(p):
-    p.add_argument("-o", "--output", default="coarm-demo", help="folder for figures, metrics and report")
-    p.add_argument("--seed", type=int, default=0, help="seed of the demonstrations and operators")
+    p.add_argument(
+        "-o", "--output", default="coarm-demo", help="folder for figures, metrics and report (default coarm-demo)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the demonstrations and operators (default 0)")
 
 
 def _demo_run(args):
