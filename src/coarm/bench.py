@@ -1752,9 +1752,10 @@ def format_summary(results):
         for name in ("steady", "long"):
             f = follow[name]
             label = f"coarm follow {name} ({f['stream_s']:.0f} s stream)"
+            # the real-time factor in words, not in the p99 column (one wall time per run, median of the runs)
+            factor = f"{f['realtime_factor']:.1f}x real time"
             cpu = f"CPU {f['cpu_s']:.2f} s = {f['cpu_realtime_factor']:.0f}x, loop {f['loop_realtime_factor']:.0f}x"
-            lines.append(f"{label:<52}{_number(f['wall_s']['median'], 's'):>12}"
-                         f"{_number(f['realtime_factor'], 'x'):>12}   {cpu}")  # fmt: skip
+            lines.append(f"{label:<52}{_number(f['wall_s']['median'], 's'):>12}{'':>12}   {factor}; {cpu}")
         lines.append(f"{'coarm follow start-up (0.05 s stream)':<52}{_number(follow['startup_s'], 's'):>12}"
                      f"{'':>12}   CPU {follow['startup_cpu_s']:.2f} s")  # fmt: skip
     soak = results.get("soak")
