@@ -916,3 +916,15 @@ def test_a_copied_integrator_is_independent_and_in_the_same_state(dmps, how):
     pose = it.pose.copy()
     twin.step(DT, 1.0)
     assert np.array_equal(it.pose, pose) and not np.array_equal(twin.pose, pose)
+
+
+@hsettings(max_examples=60, deadline=None)
+@given(j=st.integers(0, 2), progress=st.floats(-0.2, 1.2))
+def test_the_demonstrated_state_at_one_progress_is_the_vectorized_one(dmps, j, progress):
+    # the float path a switch takes on its tick, against the vectorized reference
+    lin, lrate, q, om = dmps.demonstrated(j, progress)
+    lin1, lrate1, q1, om1 = dmps.demonstrated_one(j, progress)
+    np.testing.assert_allclose(lin1, lin[0], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(lrate1, lrate[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(q1, q[0], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(om1, om[0].reshape(-1), rtol=0, atol=1e-12)

@@ -1096,3 +1096,21 @@ def test_a_new_trial_from_zero_without_reset_is_followed(peg, generalization):
     # a small step back (jitter, a repeated stamp) is still ignored
     f.step_into(float(e.t[-1]) - 0.01, np.ascontiguousarray(e.states[-1]))
     assert f.backward_ticks == held + 1 and f.gap_ticks == 1
+
+
+def test_the_switch_offset_is_the_rotation_vector_between_the_poses(peg, steady):
+    # the float path of _converge_onto, against geometry's vectorized formula
+    from coarm.geometry import quaternion_conjugate, quaternion_log, quaternion_product
+
+    _, model = peg
+    _, t, states = steady
+    f = model.follower()
+    for i in range(0, 4000, 4):
+        f.step_into(float(t[i]), np.ascontiguousarray(states[i]))
+    old = f.pose.copy()
+    f._converge_onto(2, 0.37)
+    new = f.dmp.pose
+    q_rel = quaternion_product(old[:, 3:], quaternion_conjugate(new[:, 3:]))
+    q_rel *= np.where(q_rel[:, :1] < 0.0, -1.0, 1.0)
+    np.testing.assert_allclose(f._offset["rotation"], 2.0 * quaternion_log(q_rel), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(f._offset["position"], old[:, :3] - new[:, :3], rtol=0, atol=0)

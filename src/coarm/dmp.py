@@ -654,6 +654,49 @@ class FollowerDMPs:
         om = rate[i, d:] + frac[:, None] * (rate[i + 1, d:] - rate[i, d:])
         return lin, lrate, q, om.reshape(-1, a, 3)
 
+    def demonstrated_one(self, j, progress):
+        """:meth:`demonstrated` at one progress, in Python floats: what a switch needs on its tick.
+
+        The vectorized form costs some 40 NumPy calls, ~200 µs on a switch's tick
+        with cold caches; this one a single ``searchsorted``. The arithmetic is
+        the same, operation for operation (the trigonometric functions are the
+        C library's, not NumPy's: equal to within an ulp).
+
+        Returns
+        -------
+        values, rates : list of float, length D
+        quaternions : list of list of float, A x 4
+        omega : list of float, length 3 A
+        """
+        lo, hi = int(self.sample_offset[j]), int(self.sample_offset[j + 1])
+        te = self.sample_elapsed[lo:hi]
+        d, a = self.n_linear, self.n_arms
+        e = min(max(float(progress) * float(self.duration[j]), float(te[0])), float(te[-1]))
+        i = min(max(int(np.searchsorted(te, e, side="right")) - 1, 0), hi - lo - 2)
+        t0, t1 = float(te[i]), float(te[i + 1])
+        f = (e - t0) / (t1 - t0)
+        v0, v1 = self.sample_value[lo + i].tolist(), self.sample_value[lo + i + 1].tolist()
+        r0, r1 = self.sample_rate[lo + i].tolist(), self.sample_rate[lo + i + 1].tolist()
+        lin = [v0[k] + f * (v1[k] - v0[k]) for k in range(d)]
+        lrate = [r0[k] + f * (r1[k] - r0[k]) for k in range(d)]
+        quats = []
+        for arm in range(a):
+            p, q = v0[d + 4 * arm : d + 4 * arm + 4], v1[d + 4 * arm : d + 4 * arm + 4]
+            dot = p[0] * q[0] + p[1] * q[1] + p[2] * q[2] + p[3] * q[3]
+            if dot < 0.0:
+                q = [-x for x in q]
+            theta = math.acos(min(max(abs(dot), -1.0), 1.0))
+            sin_theta = math.sin(theta)
+            if sin_theta < 1e-9:
+                wa, wb = 1.0 - f, f
+            else:
+                wa, wb = math.sin((1.0 - f) * theta) / sin_theta, math.sin(f * theta) / sin_theta
+            x = [wa * p[k] + wb * q[k] for k in range(4)]
+            norm = math.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2] + x[3] * x[3])
+            quats.append([c / norm for c in x])
+        om = [r0[k] + f * (r1[k] - r0[k]) for k in range(d, d + 3 * a)]
+        return lin, lrate, quats, om
+
     # -- model file ----------------------------------------------------------------------
     def to_arrays(self):
         """The DMPs as named plain arrays for a model file (keys prefixed ``dmp.``).
@@ -1343,13 +1386,13 @@ class DMPIntegrator:
         progress = self._check_progress(progress)
         d, a, lay = self._d, self._a, self._lay
         tau = float(self.dmps.duration[j])
-        lin, lrate, q, om = self.dmps.demonstrated(j, progress)
+        lin, lrate, q, om = self.dmps.demonstrated_one(j, progress)
         st = self._state
         st[:] = 0.0
-        st[0:d] = lin[0]
-        st[d : 2 * d] = tau * lrate[0]
-        st[2 * d : 2 * d + 4 * a] = q[0].reshape(-1)
-        st[2 * d + 4 * a : 2 * d + 7 * a] = tau * om[0].reshape(-1)
+        st[0:d] = lin
+        st[d : 2 * d] = [tau * x for x in lrate]
+        st[2 * d : 2 * d + 4 * a] = [c for quat in q for c in quat]
+        st[2 * d + 4 * a : 2 * d + 7 * a] = [tau * x for x in om]
         st[lay["s"]] = progress * tau
         st[lay["fade"]] = 1.0
         st[lay["rate"]] = 0.0

@@ -61,14 +61,13 @@ from .geometry import (
     DEFAULT_ORIENTATION_WEIGHT,
     POSE_SIZE,
     quaternion_angle,
-    quaternion_conjugate,
-    quaternion_log,
-    quaternion_product,
     slerp,
 )
 from .recognition import TRACKING, UNKNOWN, WAITING, Recognizer
 
 _INF = math.inf  # a module constant: one lookup on the per-tick path
+#: Below this norm of a quaternion's vector part its log is zero (geometry.quaternion_log's bound).
+_LOG_SMALL = 1e-12
 
 #: ``nu`` reported for a halted follower (the time constant is then infinite).
 NU_HALTED = 1e6
@@ -702,9 +701,20 @@ class Follower:
         path = dmp.read_path_velocity(np.empty((a, 6)), scalar_path)
         rate = self._rate
         off["position"][:] = old_pose[:, :3] - new_pose[:, :3]
-        q_rel = quaternion_product(old_pose[:, 3:], quaternion_conjugate(new_pose[:, 3:]))
-        q_rel *= np.where(q_rel[:, :1] < 0.0, -1.0, 1.0)
-        off["rotation"][:] = 2.0 * quaternion_log(q_rel)  # rotation vector: command = exp(r / 2) * DMP
+        # rotation vector r of q_old * conj(q_new), on its near side: command = exp(r / 2) * DMP. Per arm in
+        # floats, as geometry's quaternion_product / quaternion_log do it (a switch's tick is short of time)
+        for arm, (p, q) in enumerate(zip(old_pose[:, 3:].tolist(), new_pose[:, 3:].tolist())):
+            w1, x1, y1, z1 = p
+            w2, x2, y2, z2 = q[0], -q[1], -q[2], -q[3]
+            w = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+            x = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+            y = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+            z = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+            if w < 0.0:
+                w, x, y, z = -w, -x, -y, -z
+            norm_u = math.sqrt(x * x + y * y + z * z)
+            scale = math.atan2(norm_u, min(max(w, -1.0), 1.0)) / norm_u if norm_u > _LOG_SMALL else 1.0
+            off["rotation"][arm] = (2.0 * (x * scale), 2.0 * (y * scale), 2.0 * (z * scale))
         off["velocity"][:] = old_velocity[:, :3] - rate * path[:, :3]
         off["spin"][:] = old_velocity[:, 3:] - rate * path[:, 3:]
         off["scalars"][:] = old_scalars - dmp.scalars
