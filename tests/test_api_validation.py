@@ -271,3 +271,10 @@ def test_a_leader_arm_name_given_as_a_string_is_one_arm(tmp_path):
 
 def test_dir_shows_the_lazy_entry_points():
     assert {"fit", "load", "Model", "Settings", "Follower"} <= set(dir(coarm))
+
+
+def test_a_task_without_leaders_or_followers_says_which():
+    for leaders, followers, role in (((), ("b",), "leaders"), (("a",), [], "followers")):
+        with pytest.raises(InputError, match=f"at least one of its {role}"):
+            Task(leaders, followers)
+    assert Task(iter(["a"]), (f for f in ["b"])) == Task("a", "b")

@@ -132,8 +132,13 @@ class Task:
     followers: tuple = ("follower",)
 
     def __post_init__(self):
-        object.__setattr__(self, "leaders", _names(self.leaders))
-        object.__setattr__(self, "followers", _names(self.followers))
+        for role in ("leaders", "followers"):
+            value = getattr(self, role)
+            if not isinstance(value, str):
+                value = tuple(value)
+            if value == ():
+                raise InputError(f"a task needs at least one of its {role} (got none)")
+            object.__setattr__(self, role, _names(value))
         both = set(self.leaders) & set(self.followers)
         if both:
             raise InputError(f"arm {sorted(both)[0]!r} cannot both lead and follow")
@@ -387,8 +392,9 @@ def validate_demonstration(
 class DemonstrationSet:
     """A validated, labelled set of demonstrations of one task.
 
-    A sequence: ``len(demos)``, ``demos[i]`` (an index, negative ones too),
-    ``for d in demos``; ``demos.labels`` and ``demos.task`` describe it.
+    A sequence: ``len(demos)``, ``demos[i]`` (an index, negative ones too) or
+    ``demos["label"]``, ``for d in demos``; ``demos.labels`` and ``demos.task``
+    describe it.
 
     Parameters
     ----------

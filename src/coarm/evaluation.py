@@ -166,7 +166,8 @@ def score_run(demos, execution, run, start_exclusion=0.5, switch_exclusion=2.5, 
         ``overtake_max`` (largest ``delta~ - delta_true``), ``pause_speed_mm_s``,
         ``step_max_mm`` / ``step_max_deg``, ``switch`` (after an intent change:
         steps and the final distance to the new demo's follower path),
-        ``holding_fraction``, ``tick_us``. Statistics are ``{median, p95, max, n}``.
+        ``holding_fraction``, ``tick_us`` (``{median, p99}``, microseconds). Other
+        statistics are ``{median, p95, max, n}``.
 
     Raises
     ------

@@ -1055,6 +1055,8 @@ def simulate_operator(demos, demo, profile=None, rate=500.0, seed=0, name=None):
     if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
         raise SettingsError(f"control rate must be a positive number of Hz, got {rate!r}")
     _check_seed(seed)
+    if not isinstance(demos, DemonstrationSet):
+        raise TypeError(f"demos must be a coarm.DemonstrationSet, got {type(demos).__name__}")
     ja = _demo_index(demos, demo, "demo")
     leaders, followers = demos.task.leaders, demos.task.followers
     wander_rng, noise_rng, flip_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(3))

@@ -124,6 +124,12 @@ def read_demonstrations(path, task=None, format="auto", **options):
     Returns
     -------
     DemonstrationSet
+
+    Raises
+    ------
+    InputError
+        A missing file, an unknown format, an option the format's reader does not
+        take, or the first problem in the content (file, line, column).
     """
     fmt = detect_format(path) if format == "auto" else format
     if fmt not in READERS:
@@ -153,6 +159,11 @@ def read_leader_stream(path, leaders=("leader",), format="auto", **options):
     Returns
     -------
     LeaderStream
+
+    Raises
+    ------
+    InputError
+        As :func:`read_demonstrations`.
     """
     leaders = arm_names(leaders)  # "leader" is one arm, not six letters
     if format == "auto" and os.path.isdir(path) and not rosbag2.looks_like_rosbag2(path):
