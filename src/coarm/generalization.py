@@ -538,22 +538,38 @@ class BlendFollower(Follower):
             ref[:] = self._pose[:, 3:]
         else:
             ref[:] = self._integrators[int(np.argmax(self._w))].orientation
-        pose[:] = 0.0
-        vel[:] = 0.0
-        sc[:] = 0.0
-        for j in np.flatnonzero(self._active):
-            w = self._w[j]
+        # the weighted sums in Python floats, in the order the arrays would add them: a handful of
+        # numbers per demonstration, where NumPy's per-call cost was half of this follower's tick
+        n_arms, n_scalars = self.n_followers, len(sc)
+        refs = ref.tolist()
+        acc_p = [[0.0] * 7 for _ in range(n_arms)]
+        acc_v = [[0.0] * 6 for _ in range(n_arms)]
+        acc_s = [0.0] * n_scalars
+        weights = self._w.tolist()
+        for j in np.flatnonzero(self._active).tolist():
+            w = weights[j]
             integ = self._integrators[j]
-            p = integ.pose
-            pose[:, :3] += w * p[:, :3]
-            for a in range(self.n_followers):
-                q = p[a, 3:]
-                sign = -1.0 if float(np.dot(q, ref[a])) < 0.0 else 1.0
-                pose[a, 3:] += (w * sign) * q
-            vel += w * integ.velocity
-            sc += w * integ.scalars
-        norm = np.linalg.norm(pose[:, 3:], axis=1, keepdims=True)
-        pose[:, 3:] /= np.maximum(norm, 1e-12)
+            poses, velocities = integ.pose.tolist(), integ.velocity.tolist()
+            for a in range(n_arms):
+                p, r, acc = poses[a], refs[a], acc_p[a]
+                for k in range(3):
+                    acc[k] += w * p[k]
+                ws = w * (-1.0 if p[3] * r[0] + p[4] * r[1] + p[5] * r[2] + p[6] * r[3] < 0.0 else 1.0)
+                for k in range(3, 7):
+                    acc[k] += ws * p[k]
+                v, acc = velocities[a], acc_v[a]
+                for k in range(6):
+                    acc[k] += w * v[k]
+            if n_scalars:
+                scalars = integ.scalars.tolist()
+                for k in range(n_scalars):
+                    acc_s[k] += w * scalars[k]
+        for acc in acc_p:
+            norm = max(math.sqrt(acc[3] * acc[3] + acc[4] * acc[4] + acc[5] * acc[5] + acc[6] * acc[6]), 1e-12)
+            acc[3], acc[4], acc[5], acc[6] = acc[3] / norm, acc[4] / norm, acc[5] / norm, acc[6] / norm
+        pose[:] = acc_p
+        vel[:] = acc_v
+        sc[:] = acc_s
         # the blend moves as its weights change too: the same last-line velocity guard as every follower
         if dt > 0.0:
             self._guard(dt, pose)
