@@ -307,13 +307,9 @@ def _demo_times(path, rows, lines, col_index):
     finite = t[np.isfinite(t)]
     if not (finite.size and np.max(np.abs(finite)) > EPOCH_TIME):
         return t
-    cells = [r[col_index].strip() for r in rows]
-    try:
-        origin = Decimal(cells[0])
-        relative = np.array([float(Decimal(c) - origin) for c in cells])
-    except (InvalidOperation, ValueError):
-        return t  # a cell Decimal cannot read but float can: keep the floats (the checks below still run)
-    return relative
+    exact = _epoch_stamps([r[col_index].strip() for r in rows])
+    # a cell Decimal cannot read but float can: keep the floats (the checks below still run)
+    return t if exact is None else exact[1]
 
 
 def read_demonstrations_csv(path, task=None, min_samples=MIN_SAMPLES, unit_tolerance=UNIT_TOLERANCE):
