@@ -994,11 +994,11 @@ from coarm.scenarios import peg_transfer, standard_executions
 
 kernels = [v for m in (coarm.dmp, coarm.follower, coarm.generalization, coarm.recognition)
            for v in vars(m).values() if hasattr(v, "signatures") and hasattr(v, "py_func")]
-mode, path = sys.argv[1], sys.argv[2]
+mode, path, generalization = sys.argv[1], sys.argv[2], sys.argv[3]
 demos = peg_transfer(seed=0)
 e = standard_executions(demos, seed=0)["intent-change"]
 if mode == "save":
-    follower = fit(demos).follower()
+    follower = fit(demos).follower(generalization=generalization)
     before = [len(k.signatures) for k in kernels]
     for i in range(len(e.t)):  # the intent change switches demonstrations on the way
         follower.step_into(e.t[i], e.states[i])
@@ -1030,12 +1030,14 @@ def test_no_kernel_compiles_on_the_control_path(tmp_path):
 
     script = tmp_path / "no_compile.py"
     script.write_text(_NO_COMPILE_SCRIPT)
-    for mode in ("save", "load"):
-        out = subprocess.run(
-            [sys.executable, str(script), mode, str(tmp_path / "f.pkl")], capture_output=True, text=True, timeout=600
-        )
-        assert out.returncode == 0, out.stderr
-        assert out.stdout.strip() == "[]", (mode, out.stdout)
+    for generalization in ("none", "blend"):
+        for mode in ("save", "load"):
+            out = subprocess.run(
+                [sys.executable, str(script), mode, str(tmp_path / "f.pkl"), generalization],
+                capture_output=True, text=True, timeout=600,
+            )  # fmt: skip
+            assert out.returncode == 0, out.stderr
+            assert out.stdout.strip() == "[]", (generalization, mode, out.stdout)
 
 
 def test_the_converging_read_out_is_the_quaternion_formula(follower):

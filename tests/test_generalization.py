@@ -26,19 +26,19 @@ def peg_model(pegs):
     return fit(pegs)
 
 
-def _random_set(seed, n_demos=3, n=60):
-    """Random-walk demonstrations, leader and follower, 50 Hz."""
+def _random_set(seed, n_demos=3, n=60, leaders=("leader",)):
+    """Random-walk demonstrations, leader(s) and follower, 50 Hz."""
     rng = np.random.default_rng(seed)
     demos = []
     for j in range(n_demos):
         arms = {}
-        for arm in ("leader", "follower"):
+        for arm in (*leaders, "follower"):
             pos = np.cumsum(rng.normal(0, 2e-3, (n, 3)), axis=0)
             q = np.cumsum(rng.normal(0, 0.05, (n, 4)), axis=0) + np.array([4.0, 0, 0, 0])
             q /= np.linalg.norm(q, axis=1, keepdims=True)
             arms[arm] = ArmTrajectory(np.concatenate([pos, q], axis=1))
         demos.append(Demonstration(f"d{j}", np.arange(n) * 0.02, arms))
-    return DemonstrationSet(demos, Task())
+    return DemonstrationSet(demos, Task(leaders=leaders))
 
 
 def _offline_open_end_dtw(observations, path, wp, wq, max_step):
@@ -104,6 +104,27 @@ def test_compiled_alignment_matches_numpy(seed, horizon, steps):
         b.update(y, 0.02 * i)
         assert np.allclose(a.cost, b.cost, rtol=1e-12, atol=1e-15)
         assert np.array_equal(a.time, b.time) and np.array_equal(a.tempo, b.tempo)
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed")
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_compiled_alignment_matches_numpy_with_two_leader_arms(seed):
+    # the compiled path sums each arm's position and orientation terms apart from NumPy's arc cosines
+    demos = _random_set(seed, leaders=("left", "right"))
+    model = fit(demos)
+    rng = np.random.default_rng(seed)
+    a = DemonstrationAligner(model.database, model.sample_period, 0.3, backend="numpy")
+    b = DemonstrationAligner(model.database, model.sample_period, 0.3, backend="numba")
+    path = demos[1].state(("left", "right"))
+    idx = np.clip(np.cumsum(rng.integers(0, 3, 50)), 0, len(path) - 1)
+    for i, y in enumerate(path[idx]):
+        y = y.copy()
+        y[[0, 7]] += rng.normal(0, 3e-3, 2)
+        a.update(y, 0.02 * i)
+        b.update(y, 0.02 * i)
+        assert np.allclose(a.cost, b.cost, rtol=1e-12, atol=1e-15)
+        assert np.array_equal(a.time, b.time) and np.array_equal(a.tempo, b.tempo)
+    assert a.updates == b.updates == len(idx)
 
 
 _MODELS = {}

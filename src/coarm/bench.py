@@ -998,7 +998,7 @@ def _execution_inputs(executions, max_ticks=None):
 
 
 def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disabled=True, samples=None,
-                   numpy_repeats=1):  # fmt: skip
+                   numpy_repeats=1, blend=True):  # fmt: skip
     """Per-tick latency of recognition + follower together (:meth:`~coarm.follower.Follower.step_into`).
 
     Every tick of every standard execution (500 Hz), each execution from a
@@ -1006,9 +1006,10 @@ def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disab
     in the same process: the default backend (numba where installed) with the
     garbage collector on, as in real use; the NumPy backend (recognition and
     DMPs) with it on; and, when ``gc_disabled``, the default backend with the
-    collector off, which shows what collections cost the tail. The NumPy
-    backend, some ten times slower, runs in the first ``numpy_repeats``
-    passes only (interleaved with the others there).
+    collector off, which shows what collections cost the tail; and, when
+    ``blend``, the blend follower (``generalization="blend"``, default
+    backend, collector on). The NumPy backend, some ten times slower, runs in
+    the first ``numpy_repeats`` passes only (interleaved with the others there).
 
     Parameters
     ----------
@@ -1025,6 +1026,8 @@ def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disab
         Filled with the raw wall-clock nanoseconds per variant (for plots).
     numpy_repeats : int
         Passes of the NumPy backend.
+    blend : bool
+        Also measure the blend follower.
 
     Returns
     -------
@@ -1034,6 +1037,7 @@ def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disab
         cpu_us {...}, cpu_share, preempted_ticks, gc_collections}, ``backend``; ``tick_us_numpy``
         (the same for NumPy), ``numpy_over_default`` {median, p99} ratios;
         ``tick_us_gc_disabled`` and ``gc_on_over_off`` {median, p99} when asked;
+        ``tick_us_blend`` and ``blend_over_default`` {median, p99} when asked;
         ``ticks_per_pass``, ``repeats`` and ``numpy_repeats``.
     """
     import gc
@@ -1052,6 +1056,9 @@ def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disab
         variants.append(("numpy", True))
     if gc_disabled:
         variants.append((default, False))
+    if blend:
+        followers["blend"] = model_with_backend(model, default).follower(generalization="blend")
+        variants.append(("blend", True))
     per_pass = sum(len(t) for t, _ in inputs.values())
     passes = {v: min(numpy_repeats, repeats) if v[0] == "numpy" and default != "numpy" else repeats for v in variants}
     wall = {v: np.zeros(per_pass * passes[v], np.int64) for v in variants}
@@ -1064,8 +1071,8 @@ def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disab
             for v in variants:
                 if r >= passes[v]:
                     continue
-                backend, gc_on = v
-                follower = followers[backend]
+                name, gc_on = v
+                follower = followers[name]
                 follower.reset()
                 was_enabled = gc.isenabled()
                 if not gc_on:
@@ -1081,8 +1088,9 @@ def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disab
     for v in variants:
         stats[v]["gc_collections"] = collections[v]
     if samples is not None:
-        for (backend, gc_on), ns in wall.items():
-            samples[f"tick, {backend}{'' if gc_on else ', gc off'}"] = ns
+        for (name, gc_on), ns in wall.items():
+            label = "blend follower" if name == "blend" else name
+            samples[f"tick, {label}{'' if gc_on else ', gc off'}"] = ns
     out = {"tick_us": stats[(default, True)], "backend": default, "ticks_per_pass": per_pass, "repeats": repeats,
            "numpy_repeats": passes.get(("numpy", True), repeats)}  # fmt: skip
     if ("numpy", True) in stats and default != "numpy":
@@ -1097,6 +1105,11 @@ def tick_benchmark(model=None, executions=None, repeats=3, quick=False, gc_disab
         out["tick_us_gc_disabled"] = off
         out["gc_on_over_off"] = {"median": out["tick_us"]["median"] / off["median"],
                                  "p99": out["tick_us"]["p99"] / off["p99"]}  # fmt: skip
+    if blend:
+        mixed = stats[("blend", True)]
+        out["tick_us_blend"] = mixed
+        out["blend_over_default"] = {"median": mixed["median"] / out["tick_us"]["median"],
+                                     "p99": mixed["p99"] / out["tick_us"]["p99"]}  # fmt: skip
     return out
 
 
@@ -1645,7 +1658,7 @@ def run_benchmarks(scales=(1, 10), quick=False, progress=None, samples=None):
                   lambda: online_recognition_benchmark(model, executions, quick=quick, samples=samples))  # fmt: skip
     out["online_recognition_us"] = online["online_recognition_us"]
     out["online_recognition"] = online
-    tick = part("tick", "recognition + follower per tick (numba, numpy, gc off)",
+    tick = part("tick", "recognition + follower per tick (numba, numpy, gc off, blend follower)",
                 lambda: tick_benchmark(model, executions, quick=quick, samples=samples))  # fmt: skip
     out["tick_us"] = tick["tick_us"]
     out["tick"] = tick
@@ -1747,6 +1760,13 @@ def format_summary(results):
             r = tick["numpy_over_default"]
             lines.append(f"{'  ... numpy / ' + tick['backend']:<52}{_number(r['median'], 'x'):>12}"
                          f"{_number(r['p99'], 'x'):>12}")  # fmt: skip
+        if "tick_us_blend" in tick:
+            b = tick["tick_us_blend"]
+            row("tick, blend follower (--generalization blend)", b)
+            row("  ... recognition ticks", {"median": b["median_recognition_ticks"], "p99": b["p99_recognition_ticks"],
+                                            "n": b["n_recognition_ticks"]})  # fmt: skip
+            r = tick["blend_over_default"]
+            lines.append(f"{'  ... blend / default':<52}{_number(r['median'], 'x'):>12}{_number(r['p99'], 'x'):>12}")
     follow = results.get("follow_realtime")
     if follow:
         for name in ("steady", "long"):

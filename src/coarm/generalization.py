@@ -83,7 +83,7 @@ def demonstration_leader_paths(database):
 
 def _align_numpy(y, states, offsets, n_arms, wp, wq, cost, lo, hi, best, n_obs, band, max_step, penalty, pref,
                  out_cost, out_local):  # fmt: skip
-    """One DTW column update for every demonstration (NumPy reference of :func:`_align_loops`).
+    """One DTW column update for every demonstration (NumPy reference of :func:`_band_geometry` and :func:`_align_dp`).
 
     ``cost[offsets[j] + m]`` holds, over demonstration ``j``'s current band
     ``[lo_j, hi_j)``, the cumulative cost ``D(m)`` of the best warping path from
@@ -125,69 +125,102 @@ def _align_numpy(y, states, offsets, n_arms, wp, wq, cost, lo, hi, best, n_obs, 
         out_local[j] = c[i]
 
 
-def _align_loops(y, states, offsets, n_arms, wp, wq, cost, lo, hi, best, n_obs, band, max_step, penalty, pref,
-                 out_cost, out_local):  # fmt: skip
-    """One DTW column update for every demonstration, as loops (compiled with numba).
+def _band_geometry(y, states, offsets, n_arms, wp, best, n_obs, band, new_lo, new_hi, cell_start, position,
+                   cosine):  # fmt: skip
+    """The new bands and, for every cell of them, the pose distance's parts before its arc cosines (compiled).
 
-    Cells are visited from the top of the band down, so each reads the previous
-    column below it before it is overwritten: no second buffer.
+    Demonstration ``j``'s band is ``[new_lo_j, new_hi_j)``, its cells from
+    ``cell_start[j]`` of the flat scratch arrays: ``position[c, a]`` arm ``a``'s
+    weighted position distance, ``cosine[c, a]`` its ``min(|q_x . q_y|, 1)``.
+    The arc cosines are left to NumPy, whose SIMD ``arccos`` (where the CPU
+    has it) is several times faster than a libm call per cell, and agrees with
+    it to one unit in the last place; see :func:`_align_dp`.
     """
+    c0 = 0
     for j in range(offsets.shape[0] - 1):
         start = offsets[j]
         n_j = offsets[j + 1] - start
         if n_obs == 0:
-            new_lo = 0
-            new_hi = 1
+            lo = 0
+            hi = 1
         else:
-            new_lo = max(0, best[j] - band)
-            new_hi = min(n_j, best[j] + band + 1)
-        old_lo = lo[j]
-        old_hi = hi[j]
-        top = np.inf
-        arg = new_lo
-        arg_local = np.inf
-        for m in range(new_hi - 1, new_lo - 1, -1):
+            lo = max(0, best[j] - band)
+            hi = min(n_j, best[j] + band + 1)
+        new_lo[j] = lo
+        new_hi[j] = hi
+        cell_start[j] = c0
+        for m in range(lo, hi):
             r = start + m
-            # recognition._row_distance written out: numba's on-disk cache checks only this file, so a
-            # compiled helper called from another module could be served stale after it changed
-            c = 0.0
             for a in range(n_arms):
                 o = POSE_SIZE * a
                 dx = states[r, o] - y[o]
                 dy = states[r, o + 1] - y[o + 1]
                 dz = states[r, o + 2] - y[o + 2]
+                position[c0, a] = wp * math.sqrt(dx * dx + dy * dy + dz * dz)
                 dot = abs(
                     states[r, o + 3] * y[o + 3] + states[r, o + 4] * y[o + 4]
                     + states[r, o + 5] * y[o + 5] + states[r, o + 6] * y[o + 6]
                 )  # fmt: skip
-                c += wp * math.sqrt(dx * dx + dy * dy + dz * dz) + wq * 2.0 * math.acos(min(dot, 1.0))
+                cosine[c0, a] = min(dot, 1.0)
+            c0 += 1
+    cell_start[offsets.shape[0] - 1] = c0
+
+
+def _align_dp(offsets, n_arms, wq, cost, lo, hi, best, n_obs, max_step, penalty, pref, new_lo, new_hi, cell_start,
+              position, angle, step_cost, out_cost, out_local):  # fmt: skip
+    """One DTW column update for every demonstration, as loops (compiled with numba).
+
+    The loop form of :func:`_align_numpy` over the cells :func:`_band_geometry`
+    laid out, ``angle[c, a]`` being the arc cosine of its ``cosine``: the
+    cell's pose distance is the sum over arms of ``position[c, a] + wq * 2
+    angle[c, a]``, in the order :func:`~coarm.geometry.pose_distance` sums
+    it. Cells outside the previous band are set to ``inf`` first, so the
+    inner loop has no range tests; cells are visited from the top of the band
+    down, so each reads the previous column below it before it is
+    overwritten: no second buffer.
+    """
+    for j in range(offsets.shape[0] - 1):
+        start = offsets[j]
+        lo_j = new_lo[j]
+        hi_j = new_hi[j]
+        if n_obs > 0:
+            # cells outside the previous band are unreachable: inf, so the inner loop needs no range tests
+            for i in range(max(lo_j - max_step, 0), min(lo[j], hi_j)):
+                cost[start + i] = np.inf
+            for i in range(max(hi[j], lo_j - max_step, 0), hi_j):
+                cost[start + i] = np.inf
+            for k in range(max_step + 1):
+                step_cost[k] = penalty * abs(k - pref[j])
+        top = np.inf
+        arg = lo_j
+        arg_local = np.inf
+        for m in range(hi_j - 1, lo_j - 1, -1):
+            cell = cell_start[j] + m - lo_j
+            c = 0.0
+            for a in range(n_arms):
+                c += position[cell, a] + wq * 2.0 * angle[cell, a]
             if n_obs == 0:
                 v = c
             else:
                 pred = np.inf
-                for k in range(max_step + 1):
-                    i = m - k
-                    if i < old_lo:
-                        break
-                    if i < old_hi:
-                        p = cost[start + i] + penalty * abs(k - pref[j])
-                        if p < pred:
-                            pred = p
+                for k in range(min(max_step, m) + 1):
+                    pred = min(pred, cost[start + m - k] + step_cost[k])
                 v = c + pred
-            cost[r] = v
+            cost[start + m] = v
             # ties go to the earlier sample, as in the NumPy reference (cells are visited downward)
             if v <= top:
                 top = v
                 arg = m
                 arg_local = c
-        lo[j] = new_lo
-        hi[j] = new_hi
+        lo[j] = lo_j
+        hi[j] = hi_j
         best[j] = arg
         out_cost[j] = top / (n_obs + 1.0)
         out_local[j] = arg_local
 
 
-_ALIGN_KERNEL = jit(_align_loops)
+_BAND_KERNEL = jit(_band_geometry)
+_DP_KERNEL = jit(_align_dp)
 
 
 #: Seconds of matched times the tempo is fitted to (least squares): long enough to average the
@@ -271,14 +304,39 @@ class DemonstrationAligner:
         self.time = np.zeros(n)
         self.tempo = np.zeros(n)
         self._scratch = np.zeros(n)
+        # the compiled path's flat scratch: every cell of every band (at most 2 band + 1 per demonstration)
+        cells = int(np.minimum(np.diff(self.offsets), 2 * self.band + 1).sum())
+        n_arms = database.n_arms
+        self._new_lo = np.zeros(n, np.int64)
+        self._new_hi = np.zeros(n, np.int64)
+        self._cell_start = np.zeros(n + 1, np.int64)
+        self._position = np.zeros((cells, n_arms))
+        self._cosine = np.ones((cells, n_arms))
+        self._angle = np.zeros((cells, n_arms))
+        self._step_cost = np.zeros(self.max_step + 1)
         self._h = max(int(round(float(tempo_window) / self.period)), 1)
         self._ring = np.zeros((self._h + 1, n))
         self._ring_t = np.zeros(self._h + 1)
         self._dt = np.zeros(self._h + 1)
         self.reset()
         if self.backend == "numba":
-            self.update(self.states[0], 0.0)  # compile now, never on the control path
-            self.reset()
+            self._warm_up()
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        if self.backend == "numba":
+            # in a new process the kernels would compile (or load from numba's cache) on the first update
+            self._warm_up()
+
+    def _warm_up(self):
+        """Compile the alignment kernels now, never on the control path: on scratch copies of the state."""
+        n_arms, wp, wq = self._geometry
+        best = self._best.copy()
+        _BAND_KERNEL(self.states[0].copy(), self.states, self.offsets, n_arms, wp, best, 0, self.band, self._new_lo,
+                     self._new_hi, self._cell_start, self._position, self._cosine)  # fmt: skip
+        _DP_KERNEL(self.offsets, n_arms, wq, self._cost.copy(), self._lo.copy(), self._hi.copy(), best, 0,
+                   self.max_step, self.penalty, self._pref.copy(), self._new_lo, self._new_hi, self._cell_start,
+                   self._position, self._angle, self._step_cost, self.cost.copy(), self.local.copy())  # fmt: skip
 
     def reset(self):
         """Forget the leader's history."""
@@ -316,7 +374,14 @@ class DemonstrationAligner:
         args = (state, self.states, self.offsets, *self._geometry, self._cost, self._lo, self._hi, self._best,
                 self.updates, self.band, self.max_step, self.penalty, self._pref, self.cost, self.local)  # fmt: skip
         if self.backend == "numba":
-            _ALIGN_KERNEL(*args)
+            n_arms, wp, wq = self._geometry
+            _BAND_KERNEL(state, self.states, self.offsets, n_arms, wp, self._best, self.updates, self.band,
+                         self._new_lo, self._new_hi, self._cell_start, self._position, self._cosine)  # fmt: skip
+            # the whole scratch, used or not: a fixed cost per update, and no view to allocate
+            np.arccos(self._cosine, out=self._angle)
+            _DP_KERNEL(self.offsets, n_arms, wq, self._cost, self._lo, self._hi, self._best, self.updates,
+                       self.max_step, self.penalty, self._pref, self._new_lo, self._new_hi, self._cell_start,
+                       self._position, self._angle, self._step_cost, self.cost, self.local)  # fmt: skip
         else:
             _align_numpy(*args)
         np.take(self.elapsed, self.offsets[:-1] + self._best, out=self.time)
