@@ -135,3 +135,45 @@ def test_cli_reads_every_leader_arm_and_rejects_a_missing_one(tmp_path, endoscop
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "tool_b" in err[0]
     assert not out.exists()
+
+
+def test_cli_two_followers_with_scalars_write_each_column_under_its_own_name(tmp_path):
+    # each arm's pose then that arm's scalars, in the header and in the rows: the rows held all poses,
+    # then all scalars, so with scalars on the first of two followers every later column was shifted
+    from coarm.demonstrations import ArmTrajectory, Demonstration
+    from coarm.io import write_demonstrations
+    from coarm.scenarios import peg_transfer
+
+    pegs = peg_transfer()
+    shift = np.array([0.0, 0.3, 0.0, 0, 0, 0, 0])
+    demos = []
+    for d in pegs:
+        f = d.arms["follower"]
+        second = ArmTrajectory(f.pose + shift, {"suction": 2.0 * f.scalars["grasper"] + 1.0})
+        demos.append(Demonstration(d.label, d.t, {**d.arms, "follower2": second}))
+    two = DemonstrationSet(demos, Task(("leader",), ("follower", "follower2")))
+    write_demonstrations(tmp_path / "demos.csv", two)
+    model_path = tmp_path / "two.npz"
+    assert cli.main(["fit", str(tmp_path / "demos.csv"), "--leader", "leader", "--follower", "follower,follower2",
+                     "-o", str(model_path)]) == 0  # fmt: skip
+    ex = simulate_operator(two, 1, rate=250.0)
+    stream = tmp_path / "leader.csv"
+    from coarm.io import write_leader_stream_csv
+
+    write_leader_stream_csv(stream, ex.t, ex.states, ex.leaders)
+    out = tmp_path / "out.csv"
+    assert cli.main(["follow", str(model_path), str(stream), "-o", str(out)]) == 0
+    head, body = _columns(out)
+    pose = ("x", "y", "z", "qw", "qx", "qy", "qz")
+    first, second = [f"follower.{c}" for c in pose], [f"follower2.{c}" for c in pose]
+    tail = ["demo", "phase", "leader_phase", "nu"]
+    assert head == ["t", *first, "follower.grasper", *second, "follower2.suction", *tail]
+    col = {name: body[:, i] for i, name in enumerate(head) if name != "demo"}
+    col = {k: v.astype(float) for k, v in col.items()}
+    for c in pose:  # the second follower is the first shifted 0.3 m along y, column by column
+        want = col[f"follower.{c}"] + (0.3 if c == "y" else 0.0)
+        assert np.allclose(col[f"follower2.{c}"], want, atol=2e-3), c
+    assert np.allclose(col["follower2.suction"], 2.0 * col["follower.grasper"] + 1.0, atol=2e-3)
+    run = load(model_path).follower().run(ex.t, ex.states)
+    g = run.scalars[:, list(load(model_path).scalar_channels).index("follower.grasper")]
+    assert np.allclose(col["follower.grasper"], g, atol=1e-9)

@@ -232,7 +232,7 @@ def _follow_run(args):
 
     from .compiled import without_blas_probe
     from .follower import FOLLOWER_STATUS
-    from .io import check_output, follower_output_columns, read_leader_stream, write_follower_output_csv
+    from .io import check_output, read_leader_stream, write_follower_output_csv
     from .model import load
 
     model = load(args.model)
@@ -260,14 +260,7 @@ def _follow_run(args):
 
     run = follower.run(stream.t, stream.states, progress=progress)
     elapsed = time.perf_counter() - start
-    per_arm = {a: [c.split(".", 1)[1] for c in model.scalar_channels if c.split(".", 1)[0] == a]
-               for a in model.task.followers}  # fmt: skip
-    columns = follower_output_columns(model.task.followers, per_arm)
-    numbers = np.concatenate(
-        [run.t[:, None], run.states, run.scalars, run.phase[:, None], run.leader_phase[:, None], run.nu[:, None]],
-        axis=1,
-    )
-    labels = [model.labels[j] for j in run.demo]
+    columns, numbers, labels = model.output_table(run)  # each arm's pose, then that arm's scalars
     if str(args.output).lower().endswith(".csv"):
         numbers[:, 0] = stream.stamps(run.t)  # the input's own stamps (a bag's, epoch seconds), not t from 0
         write_follower_output_csv(args.output, columns, numbers, labels)

@@ -15,8 +15,6 @@ import json
 import os
 import time
 
-import numpy as np
-
 #: Targets of the follower on the built-in executions at 0.5-1.6x (issue 6), checked in the report.
 TARGETS = {
     "position_error_median_mm": 3.0,
@@ -118,7 +116,6 @@ def run_demo(directory, seed=0, progress=None):
     from .evaluation import VARIANTS, evaluate_suite
     from .io import (
         atomic_open,
-        follower_output_columns,
         output_folder,
         write_demonstrations,
         write_follower_output_csv,
@@ -159,15 +156,7 @@ def run_demo(directory, seed=0, progress=None):
     steady = executions["steady"]
     write_leader_stream_csv(os.path.join(out, "steady.leader.csv"), steady.t, steady.states, steady.leaders)
     run = runs["coarm"]["steady"]
-    per_arm = {a: [c.split(".", 1)[1] for c in model.scalar_channels if c.split(".", 1)[0] == a]
-               for a in model.task.followers}  # fmt: skip
-    numbers = np.concatenate(
-        [run.t[:, None], run.states, run.scalars, run.phase[:, None], run.leader_phase[:, None], run.nu[:, None]],
-        axis=1,
-    )
-    write_follower_output_csv(os.path.join(out, "steady.follower.csv"),
-                              follower_output_columns(model.task.followers, per_arm), numbers,
-                              [model.labels[j] for j in run.demo])  # fmt: skip
+    write_follower_output_csv(os.path.join(out, "steady.follower.csv"), *model.output_table(run))
 
     say("figures")
     figures = [

@@ -199,12 +199,34 @@ class Model:
 
     @property
     def follower_columns(self):
-        """Columns of the follower commands, ``arm.channel``: each arm's pose, then the scalar channels."""
+        """Columns of the follower commands, ``arm.channel``: each arm's pose, then that arm's scalar channels."""
+        return self.output_columns()[1:-4]
+
+    def output_columns(self):
+        """The columns of ``coarm follow`` output for this model (DESIGN §3), ``t`` first, ``nu`` last."""
         from .io import follower_output_columns
 
         per_arm = {a: [c.split(".", 1)[1] for c in self.scalar_channels if c.split(".", 1)[0] == a]
                    for a in self.task.followers}  # fmt: skip
-        return follower_output_columns(self.task.followers, per_arm)[1:-4]
+        return follower_output_columns(self.task.followers, per_arm)
+
+    def output_table(self, run):
+        """A :class:`~coarm.follower.FollowRun` as ``coarm follow`` writes it.
+
+        Returns
+        -------
+        columns : list of str
+            :meth:`output_columns`.
+        numbers : ndarray, shape (k, len(columns) - 1)
+            Every column but ``demo``, in column order (each arm's pose, then its scalars).
+        labels : list of str
+            The ``demo`` column: the replayed demonstration's label per tick.
+        """
+        from .io import follower_output_numbers
+
+        numbers = follower_output_numbers(run.t, run.poses, run.scalars, self.task.followers, self.scalar_channels,
+                                          run.phase, run.leader_phase, run.nu)  # fmt: skip
+        return self.output_columns(), numbers, [self.labels[j] for j in run.demo]
 
     def follower(self, settings=None, recognition=None, **changes):
         """A new online follower controller for this model.

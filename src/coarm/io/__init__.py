@@ -16,6 +16,7 @@ from .atomic import atomic_open, atomic_path, check_output, output_folder
 from .csvfiles import (
     LeaderStream,
     follower_output_columns,
+    follower_output_numbers,
     read_demonstrations_csv,
     read_leader_stream_csv,
     write_demonstrations_csv,
@@ -187,6 +188,7 @@ __all__ = [
     "output_folder",
     "detect_format",
     "follower_output_columns",
+    "follower_output_numbers",
     "read_demonstrations",
     "read_leader_stream",
     "read_npz",

@@ -594,6 +594,43 @@ def follower_output_columns(followers, scalar_channels):
     return cols + ["demo", "phase", "leader_phase", "nu"]
 
 
+def follower_output_numbers(t, poses, scalars, followers, scalar_channels, phase, leader_phase, nu):
+    """Every numeric column of ``coarm follow`` output, in :func:`follower_output_columns` order.
+
+    Each follower arm's pose is followed by that arm's own scalar channels
+    (not all poses, then all scalars), so a task with several follower arms
+    that carry scalars gets each column under its own name.
+
+    Parameters
+    ----------
+    t : ndarray, shape (k,)
+    poses : ndarray, shape (k, F, 7)
+        Follower poses, in the order of ``followers``.
+    scalars : ndarray, shape (k, S)
+        Scalar channels, in the order of ``scalar_channels``.
+    followers : sequence of str
+        Follower arm names (F).
+    scalar_channels : sequence of str
+        ``arm.channel`` of every scalar column of ``scalars`` (S).
+    phase, leader_phase, nu : ndarray, shape (k,)
+
+    Returns
+    -------
+    ndarray, shape (k, len(columns) - 2)
+        ``t``, each arm's pose and scalars, ``phase``, ``leader_phase``, ``nu``
+        (every column of :func:`follower_output_columns` but ``demo``).
+    """
+    poses = np.asarray(poses, dtype=float)
+    scalars = np.asarray(scalars, dtype=float).reshape(len(t), -1)
+    arm_of = [c.split(".", 1)[0] for c in scalar_channels]
+    parts = [np.asarray(t, dtype=float)[:, None]]
+    for i, arm in enumerate(followers):
+        parts.append(poses[:, i, :])
+        parts += [scalars[:, [j]] for j, owner in enumerate(arm_of) if owner == arm]
+    parts += [np.asarray(v, dtype=float)[:, None] for v in (phase, leader_phase, nu)]
+    return np.concatenate(parts, axis=1)
+
+
 def write_follower_output_csv(path, columns, numbers, demo_labels):
     """Write ``coarm follow`` output atomically.
 
