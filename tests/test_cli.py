@@ -229,6 +229,12 @@ def test_bad_setting_values_are_one_line(files, tmp_path, capsys):
     with pytest.raises(SystemExit) as info:  # not a number: argparse's usage error, exit 2
         cli.main(["fit", str(demos), "-o", str(out), "--window", "three"])
     assert info.value.code == 2 and not out.exists()
+    # settings that size the follower's buffers have an upper bound (a tempo window of 1e12 s was a
+    # MemoryError traceback on every follow of a model fitted with it)
+    status, _, err = main(capsys, "follow", model, leader, "-o", tmp_path / "o.csv", "--tempo-window", "1e12")
+    assert assert_error(status, err, tmp_path / "o.csv").endswith("--tempo-window must be <= 60.0, got 1000000000000.0")
+    status, _, err = main(capsys, "fit", demos, "-o", out, "--max-rate", "1e9")
+    assert "--max-rate must be <= 100.0" in assert_error(status, err, out)
 
 
 def test_endoscope_task_end_to_end(tmp_path, capsys):

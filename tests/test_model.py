@@ -22,8 +22,8 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from coarm import model as coarm_model
-from coarm.demonstrations import DemonstrationSet
-from coarm.errors import ModelFileError
+from coarm.demonstrations import Demonstration, DemonstrationSet
+from coarm.errors import InputError, ModelFileError
 from coarm.io import read_npz, write_npz
 from coarm.model import FORMAT_VERSION, Model, Settings, fit, load
 from coarm.scenarios import peg_transfer
@@ -518,3 +518,39 @@ def test_fits_run_blas_on_one_thread():
     with one_blas_thread():
         blas = [p for p in threadpoolctl.threadpool_info() if p["user_api"] == "blas"]
         assert blas and all(p["num_threads"] == 1 for p in blas)
+
+
+def test_an_inflated_member_is_refused_from_its_header_before_it_is_read(arrays, tmp_path, monkeypatch):
+    # a small file whose one array declares (and, compressed, holds) far more rows than its companions:
+    # refused from the .npy headers, before the member is decompressed or anything of its size allocated
+    import coarm.io.npzfile as npzfile
+
+    big = np.zeros((40 * len(arrays["db.sample_state"]), 7))
+    path = _write(tmp_path / "m.npz", _changed(arrays, db__sample_state=big))
+    read = []
+    real = npzfile._read_member
+    monkeypatch.setattr(
+        npzfile, "_read_member", lambda archive, info, where: read.append(where) or real(archive, info, where)
+    )
+    text = expect_refused(path, "db.sample_state", "shape", "rows")
+    assert read == [] and "one row per database sample" in text
+
+
+def test_a_sample_period_faster_than_10_khz_is_refused(arrays, tmp_path):
+    header = json.loads(str(arrays["model.header"]))
+    header["sample_period"] = 1e-9
+    path = _write(tmp_path / "m.npz", _changed(arrays, model__header=np.array(json.dumps(header))))
+    expect_refused(path, "sample period", "10 kHz")
+
+
+def test_settings_nested_too_deeply_are_one_line(arrays, tmp_path):
+    deep = "[" * 200000 + "]" * 200000
+    path = _write(tmp_path / "m.npz", _changed(arrays, model__settings=np.array(deep)))
+    expect_refused(path, "settings", "nested")
+
+
+def test_fit_refuses_demonstrations_faster_than_10_khz():
+    demos = synthetic_set((40, 44))
+    fast = DemonstrationSet([Demonstration(d.label, d.t * 1e-3, d.arms) for d in demos], demos.task)
+    with pytest.raises(InputError, match="faster than 10000 Hz"):
+        fit(fast)

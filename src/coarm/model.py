@@ -166,6 +166,10 @@ class Model:
             raise ModelFileError("the database's and the DMPs' demonstration durations differ")
         if not (self.sample_period > 0 and np.isfinite(self.sample_period)):
             raise ModelFileError(f"sample period {self.sample_period!r} is not a positive number")
+        if self.sample_period < MIN_SAMPLE_PERIOD:
+            raise ModelFileError(
+                f"sample period {self.sample_period!r} s is shorter than {MIN_SAMPLE_PERIOD:g} s (faster than 10 kHz)"
+            )
         # the DMPs' gains and basis functions follow from the fit settings: a file whose values do not
         # (e.g. a corrupted width, which sizes the integrator's buffers) would make the integrator fail
         ds = self.settings.dmp
@@ -353,6 +357,8 @@ class Model:
             raise
         except (ValueError, KeyError, TypeError, SettingsError) as e:
             raise ModelFileError(f"{source}: damaged model header or settings ({e})") from None
+        except RecursionError:
+            raise ModelFileError(f"{source}: damaged model header or settings (nested too deeply)") from None
         for key in sorted(arrays):
             value = arrays[key]
             if value.dtype.kind == "f" and value.size:
@@ -378,7 +384,7 @@ class Model:
         ------
         ModelFileError
         """
-        return cls.from_arrays(read_npz(path), source=str(path))
+        return cls.from_arrays(read_npz(path, check=_check_member_shapes), source=str(path))
 
     # -- description --------------------------------------------------------------------------
     def describe(self):
@@ -402,11 +408,21 @@ class Model:
 
 #: Largest ratio between two demonstrations' median sample periods that :func:`fit` takes.
 RATE_SPREAD = 1.5
+#: Shortest sample period of a model, seconds (10 kHz): the online buffers are sized in sample periods
+#: (the tempo fit holds ``tempo_window / period`` measurements), and no arm is recorded faster.
+MIN_SAMPLE_PERIOD = 1e-4
 
 
 def _check_common_rate(demos):
     periods = np.array([np.median(np.diff(d.t)) for d in demos])
     slow, fast = int(np.argmax(periods)), int(np.argmin(periods))
+    if periods[fast] < MIN_SAMPLE_PERIOD:
+        file, line = demos[fast].where(0)
+        raise InputError(
+            f"demonstration {demos[fast].label!r} is sampled every {periods[fast] * 1e6:.3g} µs, faster than "
+            f"{1 / MIN_SAMPLE_PERIOD:g} Hz: resample it (t in seconds?)",
+            file=file, line=line,
+        )  # fmt: skip
     file, line = demos[slow].where(0)
     if periods[slow] > RATE_SPREAD * periods[fast]:
         raise InputError(
@@ -568,6 +584,34 @@ def fit(demos, settings=None):
         database = database_from_demonstrations(demos, settings.database)
         dmps = fit_follower_dmps(demos, settings.dmp)
     return Model(demos.task, demos.labels, demos.sample_period, database, dmps, settings)
+
+
+#: Groups of a model file's arrays that hold one row each per sample or node (the database's and the
+#: DMPs' apart: their agreement with each other is checked with the arrays, with a message that says more).
+_SAME_ROWS = (
+    (("db.sample_",), "database samples"),
+    (("dmp.sample_elapsed", "dmp.sample_rate", "dmp.sample_value"), "DMP samples"),
+    (("db.node_",), "database nodes"),
+)
+
+
+def _check_member_shapes(headers):
+    """Refuse a model file whose arrays disagree in length from their ``.npy`` headers alone.
+
+    Run by :func:`~coarm.io.read_npz` before any member is decompressed: a small
+    file whose one array declares (and, compressed, holds) gigabytes of zeros is
+    refused without allocating them. ``headers`` maps member names to ``(shape, dtype)``.
+    """
+    for prefixes, what in _SAME_ROWS:
+        shapes = {k: shape for k, (shape, _) in sorted(headers.items()) if k.startswith(prefixes) and len(shape)}
+        rows = [shape[0] for shape in shapes.values()]
+        common = max(set(rows), key=rows.count, default=None)
+        for key, shape in shapes.items():
+            if shape[0] != common:
+                raise ModelFileError(
+                    f"array {key} has shape {shape}: {shape[0]} rows, where the other arrays of one row per "
+                    f"{what[:-1]} have {common}"
+                )
 
 
 def load(path):

@@ -127,14 +127,16 @@ class RecognitionSettings(SettingsBase):
     )  # fmt: skip
     tempo_window: float = setting(
         0.5, "the operator's rate is fitted to this much of the latest informative motion", unit="s", low=0.0,
-        low_open=True,
+        low_open=True, high=60.0,
     )  # fmt: skip
     tempo_uncertainty: float = setting(
         0.3, "how wrong the operator's rate may be where the pose cannot time it (dwells)", unit="demo s/s",
         low=0.0,
     )  # fmt: skip
     initial_rate: float = setting(0.0, "operator rate assumed before any motion", unit="demo s/s", low=0.0)
-    max_rate: float = setting(4.0, "fastest operator rate believed", unit="demo s/s", low=0.0, low_open=True)
+    max_rate: float = setting(
+        4.0, "fastest operator rate believed", unit="demo s/s", low=0.0, low_open=True, high=100.0
+    )  # fmt: skip
     unknown_distance: float = setting(
         0.02, "leader farther than this from every demonstrated leader pose is unknown", unit="m", low=0.0,
         low_open=True,

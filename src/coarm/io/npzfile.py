@@ -33,6 +33,9 @@ _NPY_HEADER_READERS = {
     (2, 0): np.lib.format.read_array_header_2_0,
 }
 # what zipfile, its decompressors and a damaged member raise
+#: Bytes read from a member at a time.
+_PIECE = 1 << 24
+
 _DAMAGE = (
     zipfile.BadZipFile,
     zlib.error,
@@ -75,12 +78,17 @@ def write_npz(path, arrays, compress=True):
                     np.lib.format.write_array(f, value, allow_pickle=False)
 
 
-def read_npz(path):
+def read_npz(path, check=None):
     """Read every array of an ``.npz`` archive, refusing pickled content.
 
     Parameters
     ----------
     path : str or os.PathLike
+    check : callable, optional
+        ``check(headers)`` with ``headers`` a dict of member name to ``(shape,
+        dtype)`` from the ``.npy`` headers, called before any member's data is
+        read; it raises :class:`~coarm.errors.ModelFileError` to refuse the
+        file (the message gets the path in front).
 
     Returns
     -------
@@ -118,26 +126,78 @@ def read_npz(path):
         raise ModelFileError(f"{path}: not a coarm model file (damaged or truncated archive: {e})") from None
     out = {}
     with archive:
+        members = []
         for info in archive.infolist():
             name = info.filename
             key = name[:-4] if name.endswith(".npy") else name
-            if key in out:
+            if key in (k for k, _ in members):
                 raise ModelFileError(f"{path}: member {key!r} appears twice")
             if not name.endswith(".npy") or not key:
                 raise ModelFileError(f"{path}: member {name!r} is not a .npy array")
+            members.append((key, info))
+        if check is not None:
+            headers = {}
+            for key, info in members:
+                with _damage_as_model_error(path, key):
+                    with archive.open(info) as f:
+                        shape, _, dtype = _member_header(f, info, f"{path}: member {key!r}")
+                headers[key] = (shape, dtype)
             try:
+                check(headers)
+            except ModelFileError as e:
+                raise ModelFileError(f"{path}: {e}") from None
+        for key, info in members:
+            with _damage_as_model_error(path, key):
                 out[key] = _read_member(archive, info, f"{path}: member {key!r}")
-            except ModelFileError:
-                raise
-            except _DAMAGE as e:
-                raise ModelFileError(f"{path}: member {key!r} is damaged ({_kind(e)}: {e})") from None
     return out
+
+
+class _damage_as_model_error:
+    """Turn a damaged member's low-level error into one :class:`ModelFileError` line."""
+
+    def __init__(self, path, key):
+        self.path, self.key = path, key
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, error, tb):
+        if kind is not None and issubclass(kind, _DAMAGE) and not issubclass(kind, ModelFileError):
+            raise ModelFileError(f"{self.path}: member {self.key!r} is damaged ({_kind(error)}: {error})") from None
+        return False
 
 
 def _kind(error):
     """``zlib.error``, ``zipfile.BadZipFile``, ``ValueError``: what went wrong, for a message."""
     cls = type(error)
     return cls.__name__ if cls.__module__ == "builtins" else f"{cls.__module__}.{cls.__name__}"
+
+
+def _member_header(f, info, where):
+    """Read and check a ``.npy`` member's header from the open member ``f``: ``(shape, fortran_order, dtype)``."""
+
+    def bad(why):
+        return ModelFileError(f"{where} {why}")
+
+    if f.read(len(_NPY_MAGIC)) != _NPY_MAGIC:
+        raise bad("is not a .npy array")
+    version = tuple(f.read(2))
+    if version not in _NPY_HEADER_READERS:
+        raise bad(f"is a .npy array of format version {'.'.join(map(str, version))}, which coarm does not read")
+    try:
+        shape, fortran_order, dtype = _NPY_HEADER_READERS[version](f)
+    except Exception as e:  # numpy's header parser raises ValueError, SyntaxError, TokenError, ...
+        raise bad(f"has a damaged .npy header ({_kind(e)}: {e})") from None
+    if dtype.hasobject:
+        raise bad("holds Python objects; coarm never unpickles a model file")
+    if dtype.itemsize == 0 or any(n < 0 for n in shape):
+        raise bad(f"declares an impossible array: shape {shape} of {dtype}")
+    # check the declared size against the data present before reading (or allocating) anything
+    want = math.prod(shape) * dtype.itemsize
+    have = info.file_size - f.tell()
+    if want != have:
+        raise bad(f"declares shape {shape} of {dtype}, {want} bytes, but holds {have} bytes")
+    return shape, fortran_order, dtype
 
 
 def _read_member(archive, info, where):
@@ -147,26 +207,18 @@ def _read_member(archive, info, where):
         return ModelFileError(f"{where} {why}")
 
     with archive.open(info) as f:
-        if f.read(len(_NPY_MAGIC)) != _NPY_MAGIC:
-            raise bad("is not a .npy array")
-        version = tuple(f.read(2))
-        if version not in _NPY_HEADER_READERS:
-            raise bad(f"is a .npy array of format version {'.'.join(map(str, version))}, which coarm does not read")
-        try:
-            shape, fortran_order, dtype = _NPY_HEADER_READERS[version](f)
-        except Exception as e:  # numpy's header parser raises ValueError, SyntaxError, TokenError, ...
-            raise bad(f"has a damaged .npy header ({_kind(e)}: {e})") from None
-        if dtype.hasobject:
-            raise bad("holds Python objects; coarm never unpickles a model file")
-        if dtype.itemsize == 0 or any(n < 0 for n in shape):
-            raise bad(f"declares an impossible array: shape {shape} of {dtype}")
-        # check the declared size against the data present before reading (or allocating) anything
+        shape, fortran_order, dtype = _member_header(f, info, where)
         want = math.prod(shape) * dtype.itemsize
-        have = info.file_size - f.tell()
-        if want != have:
-            raise bad(f"declares shape {shape} of {dtype}, {want} bytes, but holds {have} bytes")
-        data = f.read(want)
-        if len(data) != want or f.read(1):  # reading to the end also checks the CRC
-            raise bad(f"is truncated or damaged: {len(data)} of {want} bytes")
-    flat = np.frombuffer(bytearray(data), dtype=dtype)  # a bytearray: the array is writable
+        # into one writable buffer, in pieces: the array's own size in memory, not twice or three times it
+        data = bytearray(want)
+        got = 0
+        while got < want:
+            piece = f.read(min(_PIECE, want - got))
+            if not piece:
+                break
+            data[got : got + len(piece)] = piece
+            got += len(piece)
+        if got != want or f.read(1):  # reading to the end also checks the CRC
+            raise bad(f"is truncated or damaged: {got} of {want} bytes")
+    flat = np.frombuffer(data, dtype=dtype)
     return flat.reshape(shape, order="F" if fortran_order else "C")
