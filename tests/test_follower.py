@@ -1095,6 +1095,10 @@ def test_a_new_trial_from_zero_without_reset_is_followed(peg, generalization):
     end = e.t >= e.t[-1] - 1.0
     assert np.max(np.linalg.norm(second[end] - fresh.states[end, :3], axis=1)) < 2e-3
     assert abs(f.phase - fresh.phase[-1]) < 0.01
+    # ... along the whole way, not only at the end (a blend follower frozen at the end pose passed the above)
+    path = lambda p: float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())  # noqa: E731
+    assert path(second) > 0.9 * path(fresh.states[:, :3])
+    assert np.percentile(np.linalg.norm(second - fresh.states[:, :3], axis=1), 95) < 3e-3
     # a small step back (jitter, a repeated stamp) is still ignored
     f.step_into(float(e.t[-1]) - 0.01, np.ascontiguousarray(e.states[-1]))
     assert f.backward_ticks == held + 1 and f.gap_ticks == 1

@@ -100,8 +100,10 @@ def test_compiled_alignment_matches_numpy(seed, horizon, steps):
         y[:3] += rng.normal(0, 3e-3, 3)
         if rng.random() < 0.3:
             y[3:] *= -1.0  # the sign of a quaternion never matters
-        a.update(y, 0.02 * i)
-        b.update(y, 0.02 * i)
+        # a slow stream's several periods per update, and now and then an open begin (after a drop-out)
+        steps, open_begin = int(rng.integers(1, 4)), bool(rng.random() < 0.1)
+        a.update(y, 0.02 * i, steps, open_begin)
+        b.update(y, 0.02 * i, steps, open_begin)
         assert np.allclose(a.cost, b.cost, rtol=1e-12, atol=1e-15)
         assert np.array_equal(a.time, b.time) and np.array_equal(a.tempo, b.tempo)
 
@@ -325,3 +327,33 @@ def test_the_blend_follower_ignores_non_finite_times_and_checks_shapes(pegs, peg
         f.step(t[0], states[0][None])
     with pytest.raises(TypeError, match="np.asarray"):
         f.step_into(float(t[0]), list(states[0]))
+
+
+def _p95_mm(run, ex, mask=None):
+    err = np.linalg.norm(run.poses[:, 0, :3] - ex.follower_poses["follower"][:, :3], axis=1) * 1000.0
+    return float(np.percentile(err if mask is None else err[mask], 95))
+
+
+@pytest.mark.parametrize("rate", [30.0, 100.0])
+def test_blend_follows_a_stream_slower_than_the_demonstrations(pegs, peg_model, rate):
+    # 125 Hz demonstrations, a 30 or 100 Hz leader stream: each update brings several sample periods, and
+    # the alignment advanced as if it brought one (the blend ended at phase 0.75, 70-75 mm off)
+    ex = simulate_operator(pegs, 0, OperatorProfile(), rate=rate)
+    run = peg_model.follower(generalization="blend").run(ex.t, ex.states)
+    assert run.phase[-1] > 0.99
+    assert _p95_mm(run, ex) < 3.0
+
+
+def test_blend_returns_to_the_replayed_demonstration_after_an_unknown_excursion(pegs, peg_model):
+    # the leader 20 cm away from every demonstration for 1 s, then back on ring 1's path: the alignment
+    # waits while the leader is unknown and goes on from where it was (its costs grew during the
+    # excursion, and the blend stayed flattened over all four rings, 17 mm off, for 10 s and more)
+    ex = simulate_operator(pegs, 0, OperatorProfile(), rate=250.0)
+    states = ex.states.copy()
+    away = (ex.t >= 12.0) & (ex.t < 13.0)
+    states[away, 0] += 0.2
+    f = peg_model.follower(generalization="blend")
+    run = f.run(ex.t, states)
+    assert (run.status[away][25:] == FOLLOWER_STATUS.index("holding-unknown")).all()
+    assert _p95_mm(run, ex, ex.t >= 16.0) < 1.0
+    assert f.weights[0] > 0.99

@@ -492,6 +492,7 @@ class Follower:
             # the clock was set back (a new trial from t = 0 without reset): the stream starts again, as
             # after a gap, rather than every later tick being ignored
             self.recognizer.restart_stream(t)
+            self._stream_set_back()
             if self._t_valid > -_INF:
                 self._t_valid = t - (last - self._t_valid)  # the time since the last valid sample, kept
             last = -_INF
@@ -531,6 +532,9 @@ class Follower:
             return False
         back[0] = -_INF
         return True
+
+    def _stream_set_back(self):
+        """The clock was set back: a new trial (the recognizer's tracks take it up from where the leader is)."""
 
     def _rest_after_gap(self):
         """Start again from rest (after a gap in the stream longer than ``max_gap``)."""

@@ -50,6 +50,7 @@ from .follower import (
     speed_factor,
 )
 from .geometry import POSE_SIZE, pose_distance
+from .recognition import UNKNOWN
 
 #: Blend weights below this (with no target weight) drop their demonstration from the blend.
 _DROP_WEIGHT = 1e-4
@@ -82,7 +83,7 @@ def demonstration_leader_paths(database):
 
 
 def _align_numpy(y, states, offsets, n_arms, wp, wq, cost, lo, hi, best, n_obs, band, max_step, penalty, pref,
-                 out_cost, out_local):  # fmt: skip
+                 out_cost, out_local, open_begin=False):  # fmt: skip
     """One DTW column update for every demonstration (NumPy reference of :func:`_band_geometry` and :func:`_align_dp`).
 
     ``cost[offsets[j] + m]`` holds, over demonstration ``j``'s current band
@@ -97,13 +98,15 @@ def _align_numpy(y, states, offsets, n_arms, wp, wq, cost, lo, hi, best, n_obs, 
         D_new(m) = d(y, x_m) + min_k D_old(m - k) + penalty |k - pref_j|
 
     The new band is ``band`` samples either side of the previous best end
-    (the first observation matches the start). ``out_cost`` is the best
+    (the first observation matches the start). With ``open_begin`` (after a
+    drop-out of the stream) a path may go on from its best end so far to any
+    cell of the band: ``D_new(m) = d(y, x_m) + min D_old``, the history's cost kept. ``out_cost`` is the best
     ``D / (n_obs + 1)`` (mean distance per observation), ``out_local`` the
     distance of the newest observation at the best end.
     """
     for j in range(len(offsets) - 1):
         start, n_j = int(offsets[j]), int(offsets[j + 1] - offsets[j])
-        if n_obs == 0:
+        if n_obs == 0 and not open_begin:
             new_lo, new_hi = 0, 1
         else:
             new_lo, new_hi = max(0, int(best[j]) - band), min(n_j, int(best[j]) + band + 1)
@@ -111,6 +114,8 @@ def _align_numpy(y, states, offsets, n_arms, wp, wq, cost, lo, hi, best, n_obs, 
         c = pose_distance(states[start + m], y, wp, wq)
         if n_obs == 0:
             d = c.copy()
+        elif open_begin:
+            d = c + out_cost[j] * n_obs  # the best path so far, continued from anywhere in the band
         else:
             old = np.full(n_j + max_step, np.inf)  # old[max_step + i] = D_old(i)
             old[max_step + lo[j] : max_step + hi[j]] = cost[start + lo[j] : start + hi[j]]
@@ -126,7 +131,7 @@ def _align_numpy(y, states, offsets, n_arms, wp, wq, cost, lo, hi, best, n_obs, 
 
 
 def _band_geometry(y, states, offsets, n_arms, wp, best, n_obs, band, new_lo, new_hi, cell_start, position,
-                   cosine):  # fmt: skip
+                   cosine, open_begin):  # fmt: skip
     """The new bands and, for every cell of them, the pose distance's parts before its arc cosines (compiled).
 
     Demonstration ``j``'s band is ``[new_lo_j, new_hi_j)``, its cells from
@@ -140,7 +145,7 @@ def _band_geometry(y, states, offsets, n_arms, wp, best, n_obs, band, new_lo, ne
     for j in range(offsets.shape[0] - 1):
         start = offsets[j]
         n_j = offsets[j + 1] - start
-        if n_obs == 0:
+        if n_obs == 0 and not open_begin:
             lo = 0
             hi = 1
         else:
@@ -167,7 +172,7 @@ def _band_geometry(y, states, offsets, n_arms, wp, best, n_obs, band, new_lo, ne
 
 
 def _align_dp(offsets, n_arms, wq, cost, lo, hi, best, n_obs, max_step, penalty, pref, new_lo, new_hi, cell_start,
-              position, angle, step_cost, out_cost, out_local):  # fmt: skip
+              position, angle, step_cost, out_cost, out_local, open_begin):  # fmt: skip
     """One DTW column update for every demonstration, as loops (compiled with numba).
 
     The loop form of :func:`_align_numpy` over the cells :func:`_band_geometry`
@@ -183,7 +188,8 @@ def _align_dp(offsets, n_arms, wq, cost, lo, hi, best, n_obs, max_step, penalty,
         start = offsets[j]
         lo_j = new_lo[j]
         hi_j = new_hi[j]
-        if n_obs > 0:
+        history = out_cost[j] * n_obs  # the best cumulative cost so far (for an open begin)
+        if n_obs > 0 and not open_begin:
             # cells outside the previous band are unreachable: inf, so the inner loop needs no range tests
             for i in range(max(lo_j - max_step, 0), min(lo[j], hi_j)):
                 cost[start + i] = np.inf
@@ -201,6 +207,8 @@ def _align_dp(offsets, n_arms, wq, cost, lo, hi, best, n_obs, max_step, penalty,
                 c += position[cell, a] + wq * 2.0 * angle[cell, a]
             if n_obs == 0:
                 v = c
+            elif open_begin:
+                v = c + history
             else:
                 pred = np.inf
                 for k in range(min(max_step, m) + 1):
@@ -313,8 +321,10 @@ class DemonstrationAligner:
         self._position = np.zeros((cells, n_arms))
         self._cosine = np.ones((cells, n_arms))
         self._angle = np.zeros((cells, n_arms))
-        self._step_cost = np.zeros(self.max_step + 1)
-        self._h = max(int(round(float(tempo_window) / self.period)), 1)
+        self._step_cost = np.zeros(self.max_step * self.band + 1)
+        self._last_sample = np.diff(self.offsets) - 1
+        self.tempo_window = float(tempo_window)
+        self._h = max(int(round(self.tempo_window / self.period)), 1)
         self._ring = np.zeros((self._h + 1, n))
         self._ring_t = np.zeros(self._h + 1)
         self._dt = np.zeros(self._h + 1)
@@ -333,10 +343,11 @@ class DemonstrationAligner:
         n_arms, wp, wq = self._geometry
         best = self._best.copy()
         _BAND_KERNEL(self.states[0].copy(), self.states, self.offsets, n_arms, wp, best, 0, self.band, self._new_lo,
-                     self._new_hi, self._cell_start, self._position, self._cosine)  # fmt: skip
+                     self._new_hi, self._cell_start, self._position, self._cosine, False)  # fmt: skip
         _DP_KERNEL(self.offsets, n_arms, wq, self._cost.copy(), self._lo.copy(), self._hi.copy(), best, 0,
                    self.max_step, self.penalty, self._pref.copy(), self._new_lo, self._new_hi, self._cell_start,
-                   self._position, self._angle, self._step_cost, self.cost.copy(), self.local.copy())  # fmt: skip
+                   self._position, self._angle, self._step_cost, self.cost.copy(), self.local.copy(),
+                   False)  # fmt: skip
 
     def reset(self):
         """Forget the leader's history."""
@@ -352,9 +363,10 @@ class DemonstrationAligner:
         self._travel[:] = 0.0
         self._pref[:] = 0
         self.updates = 0
+        self._n_obs = 0
         self._t = -math.inf
 
-    def update(self, state, t):
+    def update(self, state, t, steps=1, open_begin=False):
         """Align one more leader sample.
 
         Parameters
@@ -363,25 +375,51 @@ class DemonstrationAligner:
             The newest (resampled) leader state, finite.
         t : float
             Its time, seconds (for the tempo and the memory).
+        steps : int
+            Sample periods since the previous update (a leader stream slower
+            than the demonstrations brings several per update): the path may
+            advance ``steps`` times as far, and the tempo predicts ``steps``
+            times the step. At most the band's half-width.
+        open_begin : bool
+            Start the alignment again here (after a drop-out of the stream, or
+            an excursion away from every demonstration): each demonstration's
+            band moves to where its tempo says the operator has got to in the
+            ``steps`` periods, and the best path so far may go on from any
+            cell of it (its cost, the evidence of the history, is kept).
         """
+        n_obs = self._n_obs
+        if open_begin and self.updates > 0:
+            # where each demonstration has got to at its tempo (samples per period = demo s per s)
+            np.multiply(self.tempo, float(max(int(steps), 0)), out=self._scratch)
+            np.floor(self._scratch, out=self._scratch)
+            self._best += self._scratch.astype(np.int64)
+            np.minimum(self._best, self._last_sample, out=self._best)
+        steps = min(max(int(steps), 1), self.band)
         # the step the tempo predicts, its fraction carried over (samples per update = demo s per s)
         np.floor(self._travel, out=self.time)
-        self._travel += self.tempo
+        if steps == 1:
+            self._travel += self.tempo
+        else:
+            np.multiply(self.tempo, float(steps), out=self._scratch)
+            self._travel += self._scratch
         np.floor(self._travel, out=self._scratch)
         np.subtract(self._scratch, self.time, out=self._scratch)
         self._pref[:] = self._scratch
         self._travel -= self.time
+        max_step = self.max_step * steps
         args = (state, self.states, self.offsets, *self._geometry, self._cost, self._lo, self._hi, self._best,
-                self.updates, self.band, self.max_step, self.penalty, self._pref, self.cost, self.local)  # fmt: skip
+                n_obs, self.band, max_step, self.penalty, self._pref, self.cost, self.local, open_begin)  # fmt: skip
         if self.backend == "numba":
             n_arms, wp, wq = self._geometry
-            _BAND_KERNEL(state, self.states, self.offsets, n_arms, wp, self._best, self.updates, self.band,
-                         self._new_lo, self._new_hi, self._cell_start, self._position, self._cosine)  # fmt: skip
+            _BAND_KERNEL(state, self.states, self.offsets, n_arms, wp, self._best, n_obs, self.band,
+                         self._new_lo, self._new_hi, self._cell_start, self._position, self._cosine,
+                         bool(open_begin))  # fmt: skip
             # the whole scratch, used or not: a fixed cost per update, and no view to allocate
             np.arccos(self._cosine, out=self._angle)
-            _DP_KERNEL(self.offsets, n_arms, wq, self._cost, self._lo, self._hi, self._best, self.updates,
-                       self.max_step, self.penalty, self._pref, self._new_lo, self._new_hi, self._cell_start,
-                       self._position, self._angle, self._step_cost, self.cost, self.local)  # fmt: skip
+            _DP_KERNEL(self.offsets, n_arms, wq, self._cost, self._lo, self._hi, self._best, n_obs,
+                       max_step, self.penalty, self._pref, self._new_lo, self._new_hi, self._cell_start,
+                       self._position, self._angle, self._step_cost, self.cost, self.local,
+                       bool(open_begin))  # fmt: skip
         else:
             _align_numpy(*args)
         np.take(self.elapsed, self.offsets[:-1] + self._best, out=self.time)
@@ -391,6 +429,7 @@ class DemonstrationAligner:
             f = 1.0 - math.exp(-max(t - self._t, 0.0) / self.memory)
             self.recent += f * (self.local - self.recent)
         self._t = t
+        self._n_obs = n_obs + 1
         slot = self.updates % (self._h + 1)
         self._ring[slot] = self.time
         self._ring_t[slot] = t
@@ -398,12 +437,19 @@ class DemonstrationAligner:
         n = min(self.updates, self._h + 1)
         if n > 1:
             # least-squares slope of the matched times over the window: robust to the jitter of single matches
-            tt = self._ring_t[:n]
-            dt = self._dt[:n]
+            tt, times = self._ring_t[:n], self._ring[:n]
+            oldest = self._ring_t[(self.updates - n) % (self._h + 1)]
+            if t - oldest > self.tempo_window + 0.5 * self.period:
+                # updates slower than the sample period (a slow stream): the ring spans more than the
+                # window, and the tempo is the slope over the window's seconds, not over its updates
+                keep = tt >= t - self.tempo_window - 0.5 * self.period
+                if int(keep.sum()) >= 2:
+                    tt, times = tt[keep], times[keep]
+            dt = self._dt[: len(tt)]
             np.subtract(tt, tt.mean(), out=dt)
             var = float(np.dot(dt, dt))
             if var > 0.0:
-                np.dot(dt, self._ring[:n], out=self.tempo)
+                np.dot(dt, times, out=self.tempo)
                 self.tempo /= var
                 np.clip(self.tempo, 0.0, self.max_rate, out=self.tempo)
 
@@ -473,6 +519,10 @@ class BlendFollower(Follower):
         self._active[:] = False
         self._active[0] = True
         self._lead = 0
+        self._aligned_grid = -math.inf
+        self._aligned_restarts = 0
+        self._align_lost = False
+        self._new_trial = False
         self.dmp = self._integrators[0]
         super().reset()
         self.dmp = self._integrators[0]
@@ -486,9 +536,8 @@ class BlendFollower(Follower):
         if rec is None:
             return
         t, dt = self._t, self._dt
-        obs = self.recognizer.observations
         if rec.updated:
-            self.aligner.update(obs.newest, obs.grid_elapsed)
+            self._align(rec)
             self._set_targets()
         status = self._safety_status(rec, t)
         if status == FOLLOWING:
@@ -503,6 +552,42 @@ class BlendFollower(Follower):
     def _rest_after_gap(self):
         self._rates[:] = 0.0
         super()._rest_after_gap()
+
+    def _stream_set_back(self):
+        self._new_trial = True
+
+    def _align(self, rec):
+        """Give the alignment the newest leader sample, and the sample periods it covers.
+
+        Clearly away from every demonstration (the recognizer's ``unknown``,
+        farther than twice ``unknown_distance``: an excursion, not an operator
+        a little off the demonstrated paths, whom the alignment still follows
+        best) the pose is no evidence: the alignment waits, as the recognizer's tracks do, and
+        starts again (open begin, around where each demonstration's tempo has
+        got to) when the leader is back, as after a drop-out of the stream. A
+        clock set back is a new trial: the alignment and the DMPs start again
+        at the start of the task, as after :meth:`reset` (the command moves
+        there within the velocity limits).
+        """
+        obs = self.recognizer.observations
+        if rec.status == UNKNOWN and rec.nearest > 2.0 * self.recognizer.settings.unknown_distance:
+            self._align_lost = True
+            return
+        al = self.aligner
+        if self._new_trial:
+            self._new_trial = False
+            al.reset()
+            for j in np.flatnonzero(self._active):
+                self._integrators[j].reset(int(j), 0.0)
+            open_begin, steps = False, 1
+        else:
+            elapsed = obs.grid_elapsed - self._aligned_grid if self._aligned_grid > -math.inf else al.period
+            steps = max(int(round(elapsed / al.period)), 1)
+            open_begin = self._align_lost or obs.restarts != self._aligned_restarts
+        al.update(obs.newest, obs.grid_elapsed, steps, open_begin)
+        self._aligned_grid = obs.grid_elapsed
+        self._aligned_restarts = obs.restarts
+        self._align_lost = False
 
     def _set_targets(self):
         """Target weights from the alignment costs of the ``blend_demos`` best-aligned demonstrations.
