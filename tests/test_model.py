@@ -508,6 +508,14 @@ def test_fit_warnings_name_what_looks_wrong_and_nothing_else(tmp_path):
     assert "demo 'hole' has a hole of 5.01 s between samples (median 0.01 s)" in warning
     slow = DemonstrationSet([demos[0], Demonstration("ms", d.t * 1000.0, d.arms)], demos.task)
     assert any("is sampled every 10 s (median)" in w and "milliseconds" in w for w in fit_warnings(slow))
+    # a leader that never moves: the operator's pace is never measured, no follower of the model moves
+    still = []
+    for demo in demos:
+        arms = dict(demo.arms)
+        arms["leader"] = type(arms["leader"])(np.repeat(arms["leader"].pose[:1], demo.n_samples, axis=0))
+        still.append(Demonstration(demo.label, demo.t, arms))
+    (warning,) = fit_warnings(DemonstrationSet(still, demos.task))
+    assert "the leader (leader) never moves faster than 0 m/s" in warning and "right arm?" in warning
 
 
 def test_fits_run_blas_on_one_thread():

@@ -24,6 +24,7 @@ from .demonstrations import DemonstrationSet, Task
 from .dmp import DMPSettings, FollowerDMPs, basis_count, basis_width, fit_follower_dmps
 from .errors import InputError, ModelFileError, SettingsError
 from .follower import Follower, FollowerSettings
+from .geometry import pose_distance
 from .io import read_npz, write_npz
 from .recognition import RecognitionSettings
 
@@ -463,7 +464,9 @@ def fit_warnings(demos, settings=None):
     leader stream may leave between ticks (``t`` in milliseconds?), an arm's
     positions spanning more than :data:`WORKSPACE_SPAN` (millimetres?), and a
     step between samples of more than :data:`HOLE_FACTOR` median periods and
-    ``max_gap`` (a hole in the recording, which the fit bridges in a straight line).
+    ``max_gap`` (a hole in the recording, which the fit bridges in a straight line),
+    and a leader that never moves as fast as ``tempo_speed`` (no follower of
+    the model would move).
 
     Parameters
     ----------
@@ -502,6 +505,20 @@ def fit_warnings(demos, settings=None):
         if steps[i] > max(HOLE_FACTOR * period, max_gap):
             note("hole", f"{at(d, i + 1)}demo {d.label!r} has a hole of {steps[i]:.4g} s between samples (median "
                  f"{period:.3g} s): the fit bridges it in a straight line")  # fmt: skip
+    # the operator's pace is measured where the demonstrated leader moves at least tempo_speed: a task whose
+    # leader never does can be fitted, but no follower of it moves (a leader copied from the wrong arm?)
+    rs, ds = settings.recognition, settings.database
+    fastest = 0.0
+    for d in demos:
+        state = d.state(demos.task.leaders)
+        if len(state) > 1:
+            moved = pose_distance(state[1:], state[:-1], ds.position_weight, ds.orientation_weight)
+            fastest = max(fastest, float(np.max(moved / np.maximum(np.diff(d.t), 1e-12))))
+    if fastest < rs.tempo_speed and "slow" not in found:
+        first = demos[0]
+        note("still", f"{at(first, 0)}the leader ({', '.join(demos.task.leaders)}) never moves faster than "
+             f"{fastest:.3g} m/s in any demonstration, below the {rs.tempo_speed:g} m/s where the operator's pace "
+             "is measured: no follower of this model will move (is the leader the right arm?)")  # fmt: skip
     return [sentence + (f" (and {n - 1} more demonstration{'s' if n > 2 else ''})" if n > 1 else "")
             for sentence, n in found.values()]  # fmt: skip
 
