@@ -357,3 +357,20 @@ def test_blend_returns_to_the_replayed_demonstration_after_an_unknown_excursion(
     assert (run.status[away][25:] == FOLLOWER_STATUS.index("holding-unknown")).all()
     assert _p95_mm(run, ex, ex.t >= 16.0) < 1.0
     assert f.weights[0] > 0.99
+
+
+def test_blend_takes_up_a_second_trial_with_the_clock_running_on(pegs, peg_model):
+    # trial after trial, no reset, the clock going on: the recognizer places the leader at the start of
+    # the task, out of the alignment's band's reach; the blend stood at the end of the task for good
+    ex = simulate_operator(pegs, 0, OperatorProfile(), rate=250.0)
+    f = peg_model.follower(generalization="blend")
+    first = f.run(ex.t, ex.states)
+    pose = np.zeros((len(ex.t), 3))
+    for i in range(len(ex.t)):
+        f.step_into(float(ex.t[i] + ex.t[-1] + 0.01), np.ascontiguousarray(ex.states[i]))
+        pose[i] = f.pose[0, :3]
+    path = lambda p: float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())  # noqa: E731
+    assert path(pose) > 0.9 * path(first.poses[:, 0, :3])
+    err = np.linalg.norm(pose - ex.follower_poses["follower"][:, :3], axis=1)
+    assert np.percentile(err, 95) < 0.02 and f.phase > 0.99
+    assert np.max(np.linalg.norm(np.diff(pose, axis=0), axis=1)) < 0.6e-3  # no jump on the way

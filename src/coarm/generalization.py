@@ -366,6 +366,19 @@ class DemonstrationAligner:
         self._n_obs = 0
         self._t = -math.inf
 
+    def anchor(self, times):
+        """Move every demonstration's best match to ``times`` (seconds into each, shape (J,)).
+
+        For a re-entry the band cannot reach: call :meth:`update` with
+        ``open_begin`` and ``steps=0`` next, so the alignment goes on from there.
+        """
+        if self.updates == 0:
+            return
+        for j in range(self.n_demos):
+            lo, hi = int(self.offsets[j]), int(self.offsets[j + 1])
+            self._best[j] = min(int(np.searchsorted(self.elapsed[lo:hi], float(times[j]))), hi - lo - 1)
+        np.take(self.elapsed, self.offsets[:-1] + self._best, out=self.time)
+
     def update(self, state, t, steps=1, open_begin=False):
         """Align one more leader sample.
 
@@ -567,7 +580,9 @@ class BlendFollower(Follower):
         got to) when the leader is back, as after a drop-out of the stream. A
         clock set back is a new trial: the alignment and the DMPs start again
         at the start of the task, as after :meth:`reset` (the command moves
-        there within the velocity limits).
+        there within the velocity limits); so is, with the clock running on, a
+        recognizer that places the leader at the start of the task while the
+        alignment is out of the band's reach of it.
         """
         obs = self.recognizer.observations
         if rec.status == UNKNOWN and rec.nearest > 2.0 * self.recognizer.settings.unknown_distance:
@@ -580,6 +595,21 @@ class BlendFollower(Follower):
             for j in np.flatnonzero(self._active):
                 self._integrators[j].reset(int(j), 0.0)
             open_begin, steps = False, 1
+        elif (
+            rec.time < 0.5 * self.settings.blend_horizon and rec.time + self.settings.blend_horizon < al.time[rec.demo]
+        ):
+            # the recognizer places the leader at the start of the task while the alignment is past the
+            # band's reach of it: a new trial with the clock running on. Each demonstration's alignment
+            # goes on from its recognizer track, and a DMP ahead of it starts again there (it would wait
+            # for good). Only at the start: on real recordings the two disagree by more than half the band
+            # often enough mid-task that following the recognizer anywhere cost the JIGSAWS blend
+            # 0.4-3.4 mm of median error; this costs 0.1 mm
+            al.anchor(np.clip(self.recognizer.track_times, 0.0, self.durations))
+            for j in np.flatnonzero(self._active):
+                phase = min(max(al.time[j] / self.durations[j], 0.0), 1.0)
+                if self._integrators[j].progress > phase:
+                    self._integrators[j].reset(int(j), phase)
+            open_begin, steps = True, 0
         else:
             elapsed = obs.grid_elapsed - self._aligned_grid if self._aligned_grid > -math.inf else al.period
             steps = max(int(round(elapsed / al.period)), 1)

@@ -1656,6 +1656,11 @@ class Recognizer:
             self.observe(self.observations.last_time + self.period if self.observations.count else 0.0, row)
         self.reset()
 
+    @property
+    def track_times(self):
+        """ndarray, shape (J,): each demonstration's track, seconds into it (a copy; unclamped)."""
+        return self._t.copy()
+
     def restart_stream(self, t):
         """The leader stream starts again at ``t``, its clock set back (a new trial from ``t = 0``, say).
 
