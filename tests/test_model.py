@@ -562,3 +562,14 @@ def test_fit_refuses_demonstrations_faster_than_10_khz():
     fast = DemonstrationSet([Demonstration(d.label, d.t * 1e-3, d.arms) for d in demos], demos.task)
     with pytest.raises(InputError, match="faster than 10000 Hz"):
         fit(fast)
+
+
+def test_an_empty_demonstration_label_is_refused(arrays, tmp_path):
+    # the demo column of coarm follow's output would be empty for that demonstration
+    header = json.loads(str(arrays["model.header"]))
+    header["labels"][1] = ""
+    path = _write(tmp_path / "m.npz", _changed(arrays, model__header=np.array(json.dumps(header))))
+    expect_refused(path, "label is empty")
+    demos = synthetic_set((40, 44))
+    with pytest.raises(InputError, match="demonstration 1 has an empty label"):
+        DemonstrationSet([demos[0], Demonstration("  ", demos[1].t, demos[1].arms)], demos.task)

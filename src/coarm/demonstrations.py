@@ -444,6 +444,17 @@ class DemonstrationSet:
             if not isinstance(d, Demonstration):
                 raise TypeError(f"demonstrations[{i}] must be a coarm.Demonstration, got {type(d).__name__}")
         labels = [str(d.label) for d in demos]
+        for i, lab in enumerate(labels):
+            if not lab.strip():
+                try:
+                    file, line = demos[i].where(0)
+                except (IndexError, TypeError):
+                    file, line = demos[i].source, None
+                raise InputError(
+                    f"demonstration {i} has an empty label: every demonstration needs a name (it is the demo "
+                    "column of coarm follow's output)",
+                    file=file, line=line,
+                )  # fmt: skip
         if len(set(labels)) != len(labels):
             dup = next(lab for lab in labels if labels.count(lab) > 1)
             raise InputError(f"demo label {dup!r} is used twice")

@@ -150,6 +150,8 @@ class Model:
         n = len(self.labels)
         if db.n_demos != n or dm.n_demos != n:
             raise ModelFileError(f"the database has {db.n_demos} demos and the DMPs {dm.n_demos}, the labels {n}")
+        if any(not str(x).strip() for x in self.labels):
+            raise ModelFileError("a demonstration label is empty")
         if len(set(self.labels)) != n:
             twice = sorted({x for x in self.labels if self.labels.count(x) > 1})
             raise ModelFileError(f"demonstration label(s) {', '.join(map(repr, twice))} given twice")
