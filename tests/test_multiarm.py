@@ -177,3 +177,10 @@ def test_cli_two_followers_with_scalars_write_each_column_under_its_own_name(tmp
     run = load(model_path).follower().run(ex.t, ex.states)
     g = run.scalars[:, list(load(model_path).scalar_channels).index("follower.grasper")]
     assert np.allclose(col["follower.grasper"], g, atol=1e-9)
+    # the same columns, by name, in a bag: the second arm's pose topic carries its own pose
+    pytest.importorskip("rosbags", reason="rosbags is not installed (coarm[ros])")
+    from coarm.io.rosbag2 import read_rosbag2_leader_stream
+
+    assert cli.main(["follow", str(model_path), str(stream), "-o", str(tmp_path / "out_bag")]) == 0
+    back = read_rosbag2_leader_stream(tmp_path / "out_bag", topics="leader=/follower2/pose")
+    assert np.allclose(back.states[:, :3], np.stack([col[f"follower2.{c}"] for c in "xyz"], axis=1), atol=1e-9)
