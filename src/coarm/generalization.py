@@ -328,6 +328,9 @@ class DemonstrationAligner:
         self._ring = np.zeros((self._h + 1, n))
         self._ring_t = np.zeros(self._h + 1)
         self._dt = np.zeros(self._h + 1)
+        self._keep = np.zeros(self._h + 1, bool)
+        self._kept_t = np.zeros(self._h + 1)
+        self._kept = np.zeros((self._h + 1, n))
         self.reset()
         if self.backend == "numba":
             self._warm_up()
@@ -405,7 +408,7 @@ class DemonstrationAligner:
             # where each demonstration has got to at its tempo (samples per period = demo s per s)
             np.multiply(self.tempo, float(max(int(steps), 0)), out=self._scratch)
             np.floor(self._scratch, out=self._scratch)
-            self._best += self._scratch.astype(np.int64)
+            np.add(self._best, self._scratch, out=self._best, casting="unsafe")
             np.minimum(self._best, self._last_sample, out=self._best)
         steps = min(max(int(steps), 1), self.band)
         # the step the tempo predicts, its fraction carried over (samples per update = demo s per s)
@@ -455,9 +458,12 @@ class DemonstrationAligner:
             if t - oldest > self.tempo_window + 0.5 * self.period:
                 # updates slower than the sample period (a slow stream): the ring spans more than the
                 # window, and the tempo is the slope over the window's seconds, not over its updates
-                keep = tt >= t - self.tempo_window - 0.5 * self.period
-                if int(keep.sum()) >= 2:
-                    tt, times = tt[keep], times[keep]
+                keep = self._keep[:n]
+                np.greater_equal(tt, t - self.tempo_window - 0.5 * self.period, out=keep)
+                k = int(np.count_nonzero(keep))
+                if k >= 2:  # the kept measurements, in storage order, into buffers of their own
+                    tt = np.compress(keep, tt, out=self._kept_t[:k])
+                    times = np.compress(keep, times, axis=0, out=self._kept[:k])
             dt = self._dt[: len(tt)]
             np.subtract(tt, tt.mean(), out=dt)
             var = float(np.dot(dt, dt))

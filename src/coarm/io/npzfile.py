@@ -32,10 +32,9 @@ _NPY_HEADER_READERS = {
     (1, 0): np.lib.format.read_array_header_1_0,
     (2, 0): np.lib.format.read_array_header_2_0,
 }
-# what zipfile, its decompressors and a damaged member raise
 #: Bytes read from a member at a time.
 _PIECE = 1 << 24
-
+# what zipfile, its decompressors and a damaged member raise
 _DAMAGE = (
     zipfile.BadZipFile,
     zlib.error,
@@ -126,18 +125,18 @@ def read_npz(path, check=None):
         raise ModelFileError(f"{path}: not a coarm model file (damaged or truncated archive: {e})") from None
     out = {}
     with archive:
-        members = []
+        members = {}
         for info in archive.infolist():
             name = info.filename
             key = name[:-4] if name.endswith(".npy") else name
-            if key in (k for k, _ in members):
+            if key in members:
                 raise ModelFileError(f"{path}: member {key!r} appears twice")
             if not name.endswith(".npy") or not key:
                 raise ModelFileError(f"{path}: member {name!r} is not a .npy array")
-            members.append((key, info))
+            members[key] = info
         if check is not None:
             headers = {}
-            for key, info in members:
+            for key, info in members.items():
                 with _damage_as_model_error(path, key):
                     with archive.open(info) as f:
                         shape, _, dtype = _member_header(f, info, f"{path}: member {key!r}")
@@ -146,7 +145,7 @@ def read_npz(path, check=None):
                 check(headers)
             except ModelFileError as e:
                 raise ModelFileError(f"{path}: {e}") from None
-        for key, info in members:
+        for key, info in members.items():
             with _damage_as_model_error(path, key):
                 out[key] = _read_member(archive, info, f"{path}: member {key!r}")
     return out
