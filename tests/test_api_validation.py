@@ -166,10 +166,19 @@ def test_numpy_scalars_accepted_as_settings(model):
     assert json.loads(s.to_json())["feedforward"] is True
 
 
-@pytest.mark.parametrize("value", [True, np.True_, "3", None, np.inf, pytest.param(10**400, id="huge"), 2.5])
+@pytest.mark.parametrize(
+    "value", [True, np.True_, "3", None, np.inf, pytest.param(10**400, id="huge"), pytest.param(2**63, id="int64"), 2.5]
+)
 def test_bad_int_setting_refused(value):
     with pytest.raises(SettingsError, match="setting blend_demos"):
         FollowerSettings(blend_demos=value)
+
+
+def test_a_count_past_the_kernels_integers_is_refused_not_a_numba_error(model):
+    # max_kept reached the compiled search as a 64-bit integer: 2**63 was a numba TypingError, not a SettingsError
+    with pytest.raises(SettingsError, match="setting max_kept must be <= 2147483647"):
+        model.follower(max_kept=2**63)
+    assert model.follower(max_kept=2**31 - 1).recognizer.settings.max_kept == 2**31 - 1
 
 
 def test_bool_setting_refuses_numbers():

@@ -235,6 +235,11 @@ def test_bad_setting_values_are_one_line(files, tmp_path, capsys):
     assert assert_error(status, err, tmp_path / "o.csv").endswith("--tempo-window must be <= 60.0, got 1000000000000.0")
     status, _, err = main(capsys, "fit", demos, "-o", out, "--max-rate", "1e9")
     assert "--max-rate must be <= 100.0" in assert_error(status, err, out)
+    # a count past 64 bits passed every check and was a numba traceback on the first follow
+    status, _, err = main(capsys, "fit", demos, "-o", out, "--max-kept", str(2**63))
+    assert assert_error(status, err, out) == f"coarm fit: error: --max-kept must be <= 2147483647, got {2**63}"
+    status, _, err = main(capsys, "follow", model, leader, "-o", tmp_path / "o.csv", "--max-kept", str(10**23))
+    assert "--max-kept must be <= 2147483647" in assert_error(status, err, tmp_path / "o.csv")
 
 
 def test_endoscope_task_end_to_end(tmp_path, capsys):

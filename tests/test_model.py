@@ -12,6 +12,8 @@ is wrong.
 import functools
 import json
 import os
+import subprocess
+import sys
 import tempfile
 import warnings
 from pathlib import Path
@@ -311,8 +313,9 @@ def test_damaged_header(arrays, tmp_path, header):
 @pytest.mark.parametrize(
     "change",
     [{"recognition": {"window": 0}}, {"follower": {"no_such_setting": 1}}, {"nonsense": {}},
-     {"follower": {"synthesis": "magic"}}, {"dmp": {"alpha_z": "fast"}}],
-    ids=["out-of-range", "unknown-setting", "unknown-section", "bad-choice", "not-a-number"],
+     {"follower": {"synthesis": "magic"}}, {"dmp": {"alpha_z": "fast"}}, {"recognition": {"max_kept": 1e30}}],
+    ids=["out-of-range", "unknown-setting", "unknown-section", "bad-choice", "not-a-number",
+         "a-count-past-64-bit"],
 )  # fmt: skip
 def test_damaged_settings(arrays, tmp_path, change):
     values = json.loads(str(arrays["model.settings"]))
@@ -526,6 +529,28 @@ def test_fits_run_blas_on_one_thread():
     with one_blas_thread():
         blas = [p for p in threadpoolctl.threadpool_info() if p["user_api"] == "blas"]
         assert blas and all(p["num_threads"] == 1 for p in blas)
+
+
+def test_the_first_fit_in_a_process_runs_blas_on_one_thread():
+    # threadpoolctl limits only the libraries already loaded; SciPy's own OpenBLAS, loaded by the fit's first
+    # banded solve, kept every core's thread in a plain `coarm fit` (a Knot_Tying fit 35 s instead of 3 s)
+    pytest.importorskip("threadpoolctl", reason="threadpoolctl is not installed (coarm[fast])")
+    code = (
+        "import sys, json, coarm.cli, coarm.model, threadpoolctl\n"
+        "loaded_before = 'scipy.linalg' in sys.modules\n"
+        "with coarm.model.one_blas_thread():\n"
+        "    import scipy.linalg\n"
+        "    scipy.linalg.cholesky_banded([[1.0, 1.0], [4.0, 4.0]])\n"
+        "    threads = [p['num_threads'] for p in threadpoolctl.threadpool_info() if p['user_api'] == 'blas']\n"
+        "print(json.dumps([loaded_before, threads]))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    src = str(Path(__file__).resolve().parents[1] / "src")  # this checkout's coarm, not an installed one
+    env["PYTHONPATH"] = os.pathsep.join([src, *filter(None, [os.environ.get("PYTHONPATH")])])
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    loaded_before, threads = json.loads(out.stdout)
+    assert not loaded_before, "importing the CLI loads SciPy's linear algebra: this test would show nothing"
+    assert threads and all(n == 1 for n in threads), threads
 
 
 def test_an_inflated_member_is_refused_from_its_header_before_it_is_read(arrays, tmp_path, monkeypatch):

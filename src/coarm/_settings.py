@@ -18,6 +18,11 @@ import numpy as np
 
 from .errors import SettingsError
 
+#: The largest whole-number setting without a bound of its own: each such is a count (samples, nodes,
+#: demonstrations, iterations) that indexes arrays, and the compiled kernels index with 64-bit integers;
+#: 2**31 - 1 is already far more than any machine holds.
+COUNT_LIMIT = 2**31 - 1
+
 
 def setting(default, help, unit="", low=None, high=None, choices=None, low_open=False):
     """Declare a settings field.
@@ -31,7 +36,8 @@ def setting(default, help, unit="", low=None, high=None, choices=None, low_open=
     unit : str
         Physical unit, shown in ``--help`` (``"m"``, ``"rad"``, ``"s"``...).
     low, high : float, optional
-        Inclusive bounds (``low`` exclusive when ``low_open``).
+        Inclusive bounds (``low`` exclusive when ``low_open``). A whole-number
+        setting without ``high`` is bounded by :data:`COUNT_LIMIT`.
     choices : sequence, optional
         Allowed values for a string setting.
     """
@@ -71,6 +77,8 @@ class SettingsBase:
                 else:
                     value = number
                 low, high = meta.get("low"), meta.get("high")
+                if kind is int and high is None:
+                    high = COUNT_LIMIT
                 if low is not None and (value < low or (meta.get("low_open") and value == low)):
                     op = ">" if meta.get("low_open") else ">="
                     raise SettingsError(f"setting {f.name} must be {op} {low}, got {value!r}")

@@ -89,7 +89,7 @@ class DatabaseSettings(SettingsBase):
         "2-means start: farthest pair (deterministic) or k-means++ (seeded)",
         choices=("farthest", "kmeans++"),
     )
-    seed: int = setting(0, "seed of the k-means++ start", low=0)
+    seed: int = setting(0, "seed of the k-means++ start", low=0, high=2**63 - 1)
     lloyd_iterations: int = setting(25, "most Lloyd iterations per split", low=1, high=10000)
 
     def _check(self):

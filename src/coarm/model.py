@@ -444,11 +444,19 @@ def one_blas_thread():
     wait on each other. A JIGSAWS fit took 2.1 s on an idle machine and 23 s
     beside one matrix-multiplying process; on one thread 3.5 s.
     ``pip install 'coarm[fast]'`` installs threadpoolctl.
+
+    threadpoolctl limits only the libraries loaded when the context is entered,
+    and SciPy's linear algebra brings its own OpenBLAS, so that is loaded first:
+    otherwise the first fit in a process (the one ``coarm fit`` runs) kept
+    every core's thread.
     """
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:  # an optional extra
         return contextlib.nullcontext()
+    import scipy.linalg  # noqa: F401  (its BLAS, loaded now, is limited too)
+    import scipy.sparse  # noqa: F401
+
     return threadpool_limits(limits=1, user_api="blas")
 
 
@@ -519,8 +527,9 @@ def fit_warnings(demos, settings=None):
     if fastest < rs.tempo_speed and "slow" not in found:
         first = demos[0]
         note("still", f"{at(first, 0)}the leader ({', '.join(demos.task.leaders)}) never moves faster than "
-             f"{fastest:.3g} m/s in any demonstration, below the {rs.tempo_speed:g} m/s where the operator's pace "
-             "is measured: no follower of this model will move (is the leader the right arm?)")  # fmt: skip
+             f"{fastest:.3g} m/s in any demonstration (pose distance: 1 rad counts as {ds.orientation_weight:g} m), "
+             f"below the {rs.tempo_speed:g} m/s where the operator's pace is measured: a follower of this model "
+             "never keeps pace, it only creeps after the leader's phase (is the leader the right arm?)")  # fmt: skip
     return [sentence + (f" (and {n - 1} more demonstration{'s' if n > 2 else ''})" if n > 1 else "")
             for sentence, n in found.values()]  # fmt: skip
 
