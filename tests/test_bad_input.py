@@ -270,7 +270,7 @@ def test_text_after_a_closing_quote(kind, tmp_path):
     expect_error(READ[kind], write_lines(path, lines), 5, None, "quote")
 
 
-@pytest.mark.parametrize("value", ["abc", "0.1.2", "1_000", "0x10", "1,5"], ids=repr)
+@pytest.mark.parametrize("value", ["abc", "0.1.2", "1_000", "0x10", "1,5", "\u0661\u0662", "\uff11.5"], ids=ascii)
 def test_non_numeric_cell(kind, tmp_path, value):
     path, lines = VALID[kind](tmp_path)
     set_cell(lines, 6, "leader.y", f'"{value}"' if "," in value else value)

@@ -35,6 +35,24 @@ def test_round_trip_is_exact(tmp_path):
         assert np.array_equal(a.arms["follower"].scalars["grasper"], b.arms["follower"].scalars["grasper"])
 
 
+def test_labels_round_trip_with_spaces_commas_quotes_and_non_ascii_letters(tmp_path):
+    demos = _toy_set()
+    labelled = DemonstrationSet([Demonstration(name, d.t, d.arms) for name, d in
+                                 zip(["ring 1", 'say "hi", twice', "Übergabe-ä"], demos)])  # fmt: skip
+    write_demonstrations(tmp_path / "demos.csv", labelled)
+    assert read_demonstrations(tmp_path / "demos.csv").labels == labelled.labels
+
+
+@pytest.mark.parametrize("label", ["ring\n1", "ring 1\r", "ring 1 ", " ring", "a\tb", "x\x0c"], ids=ascii)
+def test_a_label_the_reader_would_not_give_back_is_refused_and_nothing_written(tmp_path, label):
+    # 'ring\n1' was written and then refused by the reader; 'a' and 'a ' read back as one demonstration
+    demos = _toy_set()
+    labelled = DemonstrationSet([Demonstration(name, d.t, d.arms) for name, d in zip([label, "b", "c"], demos)])
+    with pytest.raises(InputError, match="cannot be written to a CSV"):
+        write_demonstrations(tmp_path / "demos.csv", labelled)
+    assert not (tmp_path / "demos.csv").exists()
+
+
 def test_nan_cell_names_line_and_column(tmp_path):
     path = tmp_path / "demos.csv"
     write_demonstrations(path, _toy_set())

@@ -151,7 +151,6 @@ def read_leader_stream(path, leaders=("leader",), format="auto", **options):
     path : str or os.PathLike
     leaders : sequence of str, or str
         Leader arm names, as in the model (a string may list several, comma-separated).
-        Leader arm names, as in the model.
     format : str
         ``"auto"`` or a key of :data:`LEADER_STREAM_READERS`.
     **options

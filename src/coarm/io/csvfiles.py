@@ -239,9 +239,11 @@ def _require_arm(
 def _numbers(path, rows, lines, col_index, col_name, missing_ok=False):
     """One column as floats, with the first bad cell located by line."""
     cells = [r[col_index].strip() for r in rows]
-    if "_" in "".join(cells):
-        # Python and NumPy read "1_000" as 1000; no CSV writer does, so it is a typo, not a number
-        k = next(k for k, c in enumerate(cells) if "_" in c)
+    joined = "".join(cells)
+    # Python and NumPy read "1_000" as 1000 and Arabic-Indic or full-width digits as digits; no CSV writer
+    # writes either, so such a cell is a typo or damage, not a number
+    if "_" in joined or not joined.isascii():
+        k = next(k for k, c in enumerate(cells) if "_" in c or not c.isascii())
         raise InputError(f"{cells[k][:40]!r} is not a number", file=path, line=int(lines[k]), column=col_name)
     try:
         values = np.array(cells, dtype=float)
@@ -404,7 +406,22 @@ def write_demonstrations_csv(path, demos):
     ----------
     path : str or os.PathLike
     demos : DemonstrationSet
+
+    Raises
+    ------
+    InputError
+        A label the reader would not give back as written (a line break or
+        other control character in it, or white space at either end, which
+        readers strip: ``'a'`` and ``'a '`` would read back as one demonstration).
+        Nothing is written.
     """
+    for d in demos:
+        if not d.label.isprintable() or d.label != d.label.strip():
+            why = "white space at an end" if d.label.isprintable() else "a line break or control character"
+            raise InputError(
+                f"demonstration label {d.label!r} cannot be written to a CSV: it has {why}, which reading "
+                "it back would not keep"
+            )
     cols = demonstration_columns(demos)
     with atomic_open(path, "w", newline="") as f:
         w = csv.writer(f, lineterminator="\n")

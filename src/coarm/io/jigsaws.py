@@ -404,9 +404,10 @@ def _select(files, users, exclude_users, trials):
             unknown = sorted((given or set()) - present)
             if unknown:
                 # a mistyped letter would otherwise silently select or exclude nothing
-                flag = "--" + name.replace("_", "-")  # as the command line spells it
+                # the command line has --exclude-users only (users to keep are a Python argument)
+                where = f"{name} (--exclude-users)" if name == "exclude_users" else name
                 raise InputError(
-                    f"{name} ({flag}): no trials of user(s) {', '.join(unknown)} here"
+                    f"{where}: no trials of user(s) {', '.join(unknown)} here"
                     f" (users present: {', '.join(sorted(present))})",
                     file=os.path.dirname(files[0]) or ".",
                 )
