@@ -134,9 +134,10 @@ def test_users_exclude_users_and_trials_select(tmp_path):
     # a letter with no trials is refused, even beside good ones: a typo must not select or exclude nothing
     for option in ({"users": "Z"}, {"users": "B,Z"}, {"exclude_users": "Z"}):
         name = next(iter(option))
-        flag = "--" + name.replace("_", "-")
+        # named as the command line has it: only --exclude-users is an option
+        where = r"exclude_users \(--exclude-users\)" if name == "exclude_users" else name
         with pytest.raises(
-            InputError, match=rf"{name} \({flag}\): no trials of user\(s\) Z here \(users present: B, C, D\)"
+            InputError, match=rf"{where}: no trials of user\(s\) Z here \(users present: B, C, D\)"
         ):
             read_jigsaws(task_folder, **option)
     with pytest.raises(InputError, match="no trial 'Knot_Tying_B009'"):
