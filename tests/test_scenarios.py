@@ -183,10 +183,23 @@ def test_the_motion_does_not_depend_on_the_sample_rate(pegs):
             assert np.allclose(a.arms[arm].pose[:n], b.arms[arm].pose[: 2 * n : 2], atol=1e-12)
 
 
-@pytest.mark.parametrize("bad", [{"seed": -1}, {"seed": 1.5}, {"rate": 0.0}, {"rate": float("nan")}, {"rate": 1.0}])
+@pytest.mark.parametrize(
+    "bad", [{"seed": -1}, {"seed": 1.5}, {"rate": 0.0}, {"rate": float("nan")}, {"rate": 1.0}, {"rate": 20000.0}]
+)
 def test_bad_generator_arguments_are_settings_errors(bad):
     with pytest.raises(SettingsError):
         peg_transfer(**bad)
+
+
+def test_scenario_rates_faster_than_a_model_takes_are_refused_at_once(tmp_path, capsys):
+    # --rate 20000 wrote demonstrations coarm fit then refused; --control-rate 1e6 ran for minutes
+    for option, value, what in (("--rate", "20000", "sample rate"), ("--control-rate", "1e6", "control rate")):
+        out = tmp_path / option.strip("-")
+        capsys.readouterr()
+        assert cli.main(["scenario", "peg-transfer", "-o", str(out), option, value]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"coarm scenario: error: {what} {float(value)!r} Hz is faster than the 10000 Hz a model takes"]
+        assert not out.exists()
 
 
 # -- interpolation helpers -----------------------------------------------------------------

@@ -229,10 +229,22 @@ def _check_seed(seed):
         raise SettingsError(f"seed must be a whole number >= 0, got {seed!r}")
 
 
+#: The fastest demonstration or control rate simulated, Hz: a model takes no demonstrations sampled faster
+#: (:data:`coarm.model.MIN_SAMPLE_PERIOD`), and a stream faster than that is millions of rows a minute.
+MAX_RATE = 10_000.0
+
+
+def _check_rate(rate, what):
+    """A sample or control rate: a positive number of Hz, at most :data:`MAX_RATE`."""
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
+        raise SettingsError(f"{what} must be a positive number of Hz, got {rate!r}")
+    if rate > MAX_RATE:
+        raise SettingsError(f"{what} {rate!r} Hz is faster than the {MAX_RATE:g} Hz a model takes")
+
+
 def _check_generator_args(seed, rate):
     _check_seed(seed)
-    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
-        raise SettingsError(f"sample rate must be a positive number of Hz, got {rate!r}")
+    _check_rate(rate, "sample rate")
     if rate < 10.0:
         raise SettingsError(f"sample rate {rate!r} Hz is too low to sample the motion (use >= 10 Hz)")
 
@@ -1052,8 +1064,7 @@ def simulate_operator(demos, demo, profile=None, rate=500.0, seed=0, name=None):
     profile = OperatorProfile() if profile is None else profile
     if not isinstance(profile, OperatorProfile):
         raise SettingsError(f"profile must be an OperatorProfile, got {type(profile).__name__}")
-    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
-        raise SettingsError(f"control rate must be a positive number of Hz, got {rate!r}")
+    _check_rate(rate, "control rate")
     _check_seed(seed)
     if not isinstance(demos, DemonstrationSet):
         raise TypeError(f"demos must be a coarm.DemonstrationSet, got {type(demos).__name__}")
@@ -1274,11 +1285,11 @@ def standard_executions(demos, seed=0, rate=500.0):
     Raises
     ------
     SettingsError
-        A seed that is not a whole number >= 0, or a control rate that is no positive number of Hz.
+        A seed that is not a whole number >= 0, or a control rate that is no positive number of Hz or above
+        :data:`MAX_RATE`.
     """
     _check_seed(seed)
-    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
-        raise SettingsError(f"control rate must be a positive number of Hz, got {rate!r}")
+    _check_rate(rate, "control rate")
     out = {}
     for i, (name, (j, profile)) in enumerate(standard_profiles(demos).items()):
         if profile.switch_to is not None and len(demos) < 2:
