@@ -136,9 +136,7 @@ def test_users_exclude_users_and_trials_select(tmp_path):
         name = next(iter(option))
         # named as the command line has it: only --exclude-users is an option
         where = r"exclude_users \(--exclude-users\)" if name == "exclude_users" else name
-        with pytest.raises(
-            InputError, match=rf"{where}: no trials of user\(s\) Z here \(users present: B, C, D\)"
-        ):
+        with pytest.raises(InputError, match=rf"{where}: no trials of user\(s\) Z here \(users present: B, C, D\)"):
             read_jigsaws(task_folder, **option)
     with pytest.raises(InputError, match="no trial 'Knot_Tying_B009'"):
         read_jigsaws(task_folder, trials="Knot_Tying_B009")
