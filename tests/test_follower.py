@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 
 from coarm import cli
 from coarm.compiled import HAVE_NUMBA
+from coarm.demonstrations import ArmTrajectory, Demonstration, DemonstrationSet
 from coarm.evaluation import distinct_mask, score_run
 from coarm.follower import (
     FOLLOWER_STATUS,
@@ -57,6 +58,11 @@ LIMIT_SLACK = 1e-3
 def peg():
     demos = peg_transfer()
     return demos, fit(demos)
+
+
+@pytest.fixture(scope="module")
+def peg_model_only(peg):
+    return peg[1]
 
 
 @pytest.fixture(scope="module")
@@ -526,6 +532,17 @@ def test_follow_cli_with_faults(tmp_path, capsys, model_file, steady, peg):
     assert np.all(step <= 0.25 * accepted_dt(tt)[1:] * (1 + LIMIT_SLACK) + 1e-9)
 
 
+@pytest.mark.parametrize("stamps", ["reversed", "constant"])
+def test_follow_cli_summary_of_a_stream_whose_stamps_cover_no_time(tmp_path, capsys, model_file, steady, stamps):
+    # the summary said "-652x real time" for a reversed stream and "0x real time" for one stamp throughout
+    e, t, states = steady
+    t, states = t[:200], states[:200]
+    tt = t[::-1].copy() if stamps == "reversed" else np.full_like(t, 1.0)
+    _, rows, err = _follow(tmp_path, capsys, model_file, tt, states, stamps)
+    assert len(rows) == len(tt) and "(stamps cover no time)" in err and "x real time" not in err
+    assert f"{len(tt) - 1} ticks ignored: time did not increase" in err
+
+
 def test_follow_cli_with_a_teleport_and_a_gap(tmp_path, capsys, model_file, steady):
     e, t, states = steady
     far = states.copy()
@@ -785,6 +802,43 @@ def test_nearest_progress_kernel_matches_the_numpy_search(peg):
         assert nearest_progress(dm, j, pose, elapsed, window, "numpy") == nearest_progress(
             dm, j, pose, elapsed, window, "numba"
         )
+
+
+def test_follower_path_arc_is_the_summed_pose_distance_per_demonstration(peg):
+    from coarm.follower import follower_path_arc
+
+    dm = peg[1].dmps
+    arc = follower_path_arc(dm)
+    for j in range(dm.n_demos):
+        lo, hi = dm.sample_offset[j], dm.sample_offset[j + 1]
+        value = dm.sample_value[lo:hi]
+        ref = [0.0]
+        for k in range(1, hi - lo):  # one sample pair at a time
+            step = np.linalg.norm(value[k, :3] - value[k - 1, :3])
+            step += 0.03 * quaternion_angle(value[k, dm.n_linear :], value[k - 1, dm.n_linear :])
+            ref.append(ref[-1] + float(step))
+        assert np.allclose(arc[lo:hi], ref, rtol=1e-12, atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 3), st.floats(-1.0, 25.0), st.floats(0.0, 4.0), st.floats(0.0, 0.05), st.integers(0, 10**6))
+def test_a_switch_never_skips_more_of_the_new_path_than_projection_skip(peg_model_only, j, elapsed, window, skip,
+                                                                      row):  # fmt: skip
+    # the projected point is at or behind the leader's time, or ahead of it by at most `skip` of follower motion
+    from coarm.follower import follower_path_arc, nearest_progress
+
+    dm = peg_model_only.dmps
+    arc = follower_path_arc(dm)
+    pose = dm.sample_value[row % len(dm.sample_value)]
+    pose = np.concatenate([pose[:3], pose[dm.n_linear : dm.n_linear + 4]])[None]
+    lo, hi = dm.sample_offset[j], dm.sample_offset[j + 1]
+    te = dm.sample_elapsed[lo:hi]
+    got = nearest_progress(dm, j, pose, elapsed, window, "numpy", arc, skip) * dm.duration[j]
+    if got <= max(elapsed, 0.0) + 1e-12:  # at or behind the leader (a time before the start is the start)
+        return
+    at = lo + max(int(np.searchsorted(te, elapsed, side="right")) - 1, 0)
+    to = lo + int(np.searchsorted(te, got - 1e-12, side="left"))
+    assert got <= elapsed + window + 1e-9 and arc[to] - arc[at] <= skip + 1e-12
 
 
 def test_a_switch_converges_onto_the_new_path_continuously(endoscope):
@@ -1120,3 +1174,62 @@ def test_the_switch_offset_is_the_rotation_vector_between_the_poses(peg, steady)
     q_rel *= np.where(q_rel[:, :1] < 0.0, -1.0, 1.0)
     np.testing.assert_allclose(f._offset["rotation"], 2.0 * quaternion_log(q_rel), rtol=0, atol=1e-15)
     np.testing.assert_allclose(f._offset["position"], old[:, :3] - new[:, :3], rtol=0, atol=0)
+
+
+# -- demonstrations whose followers start apart; ticks coarse against a short task (black-box round 5) --
+
+
+def _straight_task(followers, duration=4.0, rate=125.0):
+    """One demonstration per ``(leader end, follower waypoints)``: the leader along a line, the follower
+    through its waypoints (m), both eased in and out over ``duration`` s."""
+    t = np.arange(int(round(duration * rate)) + 1) / rate
+    s = 0.5 - 0.5 * np.cos(np.pi * t / t[-1])
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1))
+    out = []
+    for k, (leader_end, waypoints) in enumerate(followers):
+        leader = np.asarray(leader_end, float)[None] * s[:, None]
+        wp = np.asarray(waypoints, float)
+        u = s * (len(wp) - 1)
+        follower = np.column_stack([np.interp(u, np.arange(len(wp)), wp[:, c]) for c in range(3)])
+        arms = {"leader": ArmTrajectory(np.column_stack([leader, q])),
+                "follower": ArmTrajectory(np.column_stack([follower, q]))}  # fmt: skip
+        out.append(Demonstration(f"d{k}", t, arms))
+    return DemonstrationSet(out)
+
+
+def test_a_switch_is_never_projected_ahead_of_the_leader():
+    # the command stands at demonstration 0's start; demonstration 1's follower passes near there late in
+    # its task. Projected onto the nearest pose, the follower was put at phase 0.75 with the leader at 0.1,
+    # halted for 3 s and skipped 3/4 of the motion; it goes on from no further along than the leader
+    demos = _straight_task([((0.1, 0.0, 0.0), [(0.0, 0.0, 0.0), (0.05, 0.0, 0.0)]),
+                            ((0.0, 0.1, 0.0), [(0.2, 0.2, 0.0), (0.0, 0.02, 0.0), (-0.1, 0.0, 0.0)])])  # fmt: skip
+    model = fit(demos)
+    d = demos[1]
+    t = np.arange(int(5.0 * 500)) / 500
+    lead = np.column_stack([np.interp(np.minimum(t, d.t[-1]), d.t, d.arms["leader"].pose[:, c]) for c in range(7)])
+    run = model.follower().run(t, lead)
+    following = run.status == FOLLOWING
+    assert np.all(run.demo[following] == 1)
+    assert np.max(run.phase - run.leader_phase) <= 0.02
+    # the leaders start alike (the follower holds, ambiguous); then it goes to the recognized path at the
+    # velocity limit, 28 cm in about 2 s, and follows it to its end
+    check_output(run, t)
+    late = t >= 2.25
+    path = np.column_stack([np.interp(t[late], d.t, d.arms["follower"].pose[:, c]) for c in range(3)])
+    assert np.max(np.linalg.norm(run.poses[late, 0, :3] - path, axis=1)) < 0.002
+    assert np.linalg.norm(run.poses[-1, 0, :3] - d.arms["follower"].pose[-1, :3]) < 1e-3
+
+
+@pytest.mark.parametrize("speed", [0.5, 1.0])
+def test_ticks_coarse_against_a_short_task_never_carry_the_follower_past_the_leader(speed):
+    # a 0.6 s task streamed at 5 Hz (ticks 0.2 s, within max_gap): the catch-up gain took the follower
+    # 0.22-0.38 of the task past the leader in one tick
+    demos = _straight_task([((0.1, 0.0, 0.0), [(0.0, 0.0, 0.0), (0.0, 0.05, 0.0)])], duration=0.6, rate=100.0)
+    model = fit(demos)
+    d = demos[0]
+    t = np.arange(0.0, 0.6 / speed + 1.0, 0.2)
+    u = np.minimum(t * speed, 0.6)
+    lead = np.column_stack([np.interp(u, d.t, d.arms["leader"].pose[:, c]) for c in range(7)])
+    run = model.follower().run(t, lead)
+    assert np.max(run.phase - run.leader_phase) <= 1e-9
+    assert run.phase[-1] == 1.0

@@ -273,7 +273,9 @@ def _follow_run(args):
     span = float(stream.t[-1] - stream.t[0]) if k > 1 else 0.0
     held = {FOLLOWER_STATUS[i]: int(np.sum(run.status == i)) for i in range(len(FOLLOWER_STATUS))}
     missing = int(np.sum(~np.isfinite(stream.states).all(axis=1)))
-    notes = [f"{k} ticks in {elapsed:.2f} s ({span / elapsed if elapsed > 0 else float('inf'):.3g}x real time)"]
+    # a stream whose last stamp is not after its first covers no time: a real-time factor would be 0 or negative
+    pace = f"{span / elapsed if elapsed > 0 else float('inf'):.3g}x real time" if span > 0 else "stamps cover no time"
+    notes = [f"{k} ticks in {elapsed:.2f} s ({pace})"]
     if run.backward_ticks:
         notes.append(f"{run.backward_ticks} ticks ignored: time did not increase")
     if run.gap_ticks:

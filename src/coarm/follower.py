@@ -35,11 +35,13 @@ Beyond the paper (each a setting, each measured by ``coarm evaluate``):
   demonstrations scoring within ``ambiguity_margin`` whose follower targets
   differ by more than ``ambiguity_distance``) brings the rate to zero: the
   follower decelerates and holds, never guesses.
-* **Switching.** When the recognized demonstration changes, the DMPs switch
-  (state kept, drive cross-faded) and the progress continues from the point of
-  the new demonstration's follower path nearest to where the follower is, close
-  to the leader's phase: at a shared rest pose the follower need not run
-  through a whole demonstration to get back in step.
+* **Switching.** When the recognized demonstration changes, the progress
+  continues from the point of the new demonstration's follower path nearest to
+  where the follower is, at or behind the leader's time (ahead of it only over
+  ``projection_skip`` of the path's motion: a dwell, never a motion skipped),
+  and the command converges onto the new path (``switching="converge"``; or
+  the DMP state is kept and the drive cross-faded, DESIGN §4.4). At the first
+  answer the follower was on no path: it starts at the leader's time.
 
 Ablations (``synthesis``, ``speed_adaptation``) reproduce what the paper argues
 in words: without speed adaptation the follower runs at demonstration speed and
@@ -106,7 +108,16 @@ class FollowerSettings(SettingsBase):
         0.005, "... and matter when their follower targets differ by more than this", unit="m", low=0.0
     )
     projection_window: float = setting(
-        3.0, "on a switch, look this far around the leader's time for the nearest follower pose", unit="s", low=0.0
+        3.0,
+        "on a switch, look back this far from the leader's time for the nearest follower pose",
+        unit="s",
+        low=0.0,
+    )
+    projection_skip: float = setting(
+        0.005,
+        "... and ahead of it only as far as that skips this much of the new path's motion",
+        unit="m",
+        low=0.0,
     )
     switching: str = setting(
         "converge",
@@ -335,6 +346,8 @@ class Follower:
         self._state_shape = (model.database.sample_state.shape[1],)
         self._leaders = tuple(model.task.leaders)
         self._limits = (s.max_linear_velocity, s.max_angular_velocity)
+        self._durations = dm.duration.tolist()  # tau_j, seconds: Python floats for the per-tick arithmetic
+        self._follower_arc = follower_path_arc(dm)
         # per demonstration, its follower samples (times, positions (n, A, 3)): cheap target look-ups
         off = dm.sample_offset
         self._sample_times = [dm.sample_elapsed[off[j] : off[j + 1]] for j in range(dm.n_demos)]
@@ -603,6 +616,9 @@ class Follower:
         s = self.settings
         if dt <= 0.0:
             return
+        if target > 0.0:
+            target = min(target, catch_up_limit(self._leader_phase, self.dmp.progress,
+                                                self._durations[self.dmp.demo], rec.rate, dt))  # fmt: skip
         lin, ang = self.dmp.path_speed()
         rate = self._rate
         step = s.rate_slew * dt
@@ -668,10 +684,17 @@ class Follower:
     def _switch(self, rec):
         """Switch the DMPs to the recognized demonstration, continuing from the nearest follower pose."""
         j = rec.demo
-        progress = nearest_progress(
-            self.model.dmps, j, self._pose, rec.time, self.settings.projection_window, self.dmp.backend
-        )
-        if self.settings.switching == "converge" and self._started and self.settings.synthesis == "dmp":
+        if self._started:
+            s = self.settings
+            progress = nearest_progress(self.model.dmps, j, self._pose, rec.time, s.projection_window,
+                                        self.dmp.backend, self._follower_arc, s.projection_skip)  # fmt: skip
+        else:
+            # the first answer: the command stands where it was put before any (the first demonstration's
+            # start), no place on any path it followed. Projected from there, a follower could be put far
+            # ahead of the leader (where that path happens to pass the first demonstration's start) and
+            # halt there, skipping the motion in between: it starts where the leader is, and converges
+            progress = min(max(rec.time / self.model.dmps.duration[j], 0.0), 1.0)
+        if self.settings.switching == "converge" and self.settings.synthesis == "dmp":
             self._converge_onto(j, progress)
         else:
             self.dmp.switch(j, progress)
@@ -1062,13 +1085,78 @@ def _time_stamp(t):
     raise InputError(f"time stamp t must be one real number (seconds), got {got}")
 
 
-def nearest_progress(dmps, demo, poses, elapsed, window, backend="numpy"):
+def catch_up_limit(leader_phase, progress, duration, tempo, dt):
+    """The highest rate at which a follower behind the leader does not pass it in a tick.
+
+    The speed law's catch-up gain (up to ``1 / nu_min``) is meant for ticks that
+    move the phase a little; over a tick long against the demonstration (a
+    coarse stream, a short task) it would carry the follower past the leader in
+    one step: a 0.22 s tick of a 0.3 s task took it from phase 0 to 1 with the
+    leader at 0.41. It goes no further than where the leader will be at the
+    end of the tick, at its tempo.
+
+    Parameters
+    ----------
+    leader_phase, progress : float
+        The leader's phase and the follower's progress, in ``[0, 1]``.
+    duration : float
+        The demonstration's ``tau_j``, seconds.
+    tempo : float
+        The leader's tempo, demonstration seconds per second.
+    dt : float
+        The tick, seconds (> 0).
+
+    Returns
+    -------
+    float
+        Demonstration seconds per second; ``inf`` for a follower level with or ahead of the leader (the speed law
+        slows it there).
+    """
+    behind = (leader_phase - progress) * duration
+    return behind / dt + tempo if behind > 0.0 else math.inf
+
+
+def follower_path_arc(dmps):
+    """Length of each demonstration's follower path up to each of its samples.
+
+    Summed over follower arms in the distance :func:`nearest_progress` uses
+    (position in metres plus ``DEFAULT_ORIENTATION_WEIGHT`` per radian), from
+    zero at each demonstration's first sample.
+
+    Parameters
+    ----------
+    dmps : FollowerDMPs
+
+    Returns
+    -------
+    ndarray, shape (n_samples,)
+        Metres-equivalent, aligned with ``dmps.sample_elapsed``.
+    """
+    value, a, d = dmps.sample_value, dmps.n_arms, dmps.n_linear
+    pos = value[:, : 3 * a].reshape(-1, a, 3)
+    quat = value[:, d:].reshape(-1, a, 4)
+    step = np.linalg.norm(np.diff(pos, axis=0), axis=2) + DEFAULT_ORIENTATION_WEIGHT * quaternion_angle(
+        quat[1:], quat[:-1]
+    )
+    step = np.concatenate([[0.0], step.sum(axis=1)])
+    step[dmps.sample_offset[:-1]] = 0.0  # no length from one demonstration's last sample to the next one's first
+    arc = np.cumsum(step)
+    return arc - np.repeat(arc[dmps.sample_offset[:-1]], np.diff(dmps.sample_offset))
+
+
+def nearest_progress(dmps, demo, poses, elapsed, window, backend="numpy", arc=None, skip=0.0):
     """Progress in a demonstration whose follower pose is nearest to given poses, near a time.
 
-    Candidates are the demonstrated follower samples within ``window`` seconds of
-    ``elapsed``; the distance is summed over follower arms (position in metres
-    plus ``DEFAULT_ORIENTATION_WEIGHT``, 0.03 m, per radian), and ties (a follower at rest over a stretch of the
-    demonstration) go to the sample nearest in time to ``elapsed``.
+    Candidates are the demonstrated follower samples from ``window`` seconds
+    before ``elapsed`` on, and ahead of ``elapsed`` only as far as the follower
+    path moves ``skip`` from there (``arc``, :func:`follower_path_arc`; none
+    without it): a follower put further along than the leader halts there and
+    never makes the motion in between, so it may skip a dwell or a few
+    millimetres, not a motion (a path that passes near where the follower
+    stands only later in the task). The distance is summed over follower arms
+    (position in metres plus ``DEFAULT_ORIENTATION_WEIGHT``, 0.03 m, per
+    radian), and ties (a follower at rest over a stretch of the demonstration)
+    go to the sample nearest in time to ``elapsed``.
 
     Parameters
     ----------
@@ -1081,6 +1169,10 @@ def nearest_progress(dmps, demo, poses, elapsed, window, backend="numpy"):
         Seconds.
     backend : {"numpy", "numba"}
         The compiled search where numba is installed, else the NumPy one.
+    arc : ndarray, shape (n_samples,), optional
+        :func:`follower_path_arc` of ``dmps``.
+    skip : float
+        Most follower path (metres-equivalent) a candidate ahead of ``elapsed`` may skip.
 
     Returns
     -------
@@ -1090,7 +1182,10 @@ def nearest_progress(dmps, demo, poses, elapsed, window, backend="numpy"):
     lo, hi = int(dmps.sample_offset[demo]), int(dmps.sample_offset[demo + 1])
     te = dmps.sample_elapsed[lo:hi]
     a = lo + int(np.searchsorted(te, elapsed - window, side="left"))
-    b = lo + int(np.searchsorted(te, elapsed + window, side="right"))
+    b = lo + int(np.searchsorted(te, elapsed, side="right"))
+    if arc is not None and skip > 0.0 and lo < b < hi:
+        ahead = lo + int(np.searchsorted(arc[lo:hi], arc[b - 1] + skip, side="right"))
+        b = max(b, min(ahead, lo + int(np.searchsorted(te, elapsed + window, side="right"))))
     if b <= a:
         return float(min(max(elapsed / dmps.duration[demo], 0.0), 1.0))
     if backend == "numba" and _NEAREST_KERNEL is not None:
@@ -1154,6 +1249,7 @@ __all__ = [
     "FollowRun",
     "NU_HALTED",
     "TRACKING",
+    "follower_path_arc",
     "nearest_progress",
     "slerp",
     "speed_factor",

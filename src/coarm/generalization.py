@@ -47,6 +47,7 @@ from .follower import (
     NU_HALTED,
     STARTING,
     Follower,
+    catch_up_limit,
     speed_factor,
 )
 from .geometry import POSE_SIZE, pose_distance
@@ -692,6 +693,8 @@ class BlendFollower(Follower):
                         target = max(r + max(r, s.catch_up_floor) * (gain - 1.0), 0.0)
                     else:
                         target = gain
+                    target = min(target, catch_up_limit(self.aligner.time[j] / self.durations[j], integ.progress,
+                                                        self.durations[j], self.aligner.tempo[j], dt))  # fmt: skip
             lin, ang = integ.path_speed()
             rate = self._rates[j]
             step = s.rate_slew * dt
