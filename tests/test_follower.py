@@ -1011,6 +1011,24 @@ def test_step_into_wants_an_array_and_a_time_number(peg, steady):
     assert f.backward_ticks == 0
 
 
+def test_a_masked_leader_entry_is_a_missing_sample(peg, steady, clean):
+    # step read the number under the mask as a pose; step_into failed with an internal TypeError
+    _, t, states = steady
+    n = int(15.0 * 500)
+    t, states = t[:n], states[:n]
+    hidden = np.zeros(states.shape, bool)
+    hidden[(t >= FAULT) & (t < FAULT + 0.5), 0] = True
+    masked = np.ma.masked_array(np.where(hidden, 5.0, states), mask=hidden)  # 5 m under the mask
+    as_nan = np.where(hidden, np.nan, states)
+    expected = peg[1].follower().run(t, as_nan)
+    assert np.array_equal(peg[1].follower().run(t, masked).states, expected.states)
+    f = peg[1].follower()
+    poses = np.array([f.step(t[i], masked[i]).poses[0] for i in range(n)])
+    assert np.array_equal(poses, expected.poses[:, 0])
+    with pytest.raises(TypeError, match=r"masked array.*np\.ma\.filled"):
+        peg[1].follower().step_into(0.0, masked[0])
+
+
 def test_run_checks_its_arrays(peg, steady):
     from coarm.errors import InputError
 

@@ -438,7 +438,8 @@ class Follower:
           (a zero quaternion, one scaled by 0.5 or 100), is a *missing sample*:
           the tick advances the follower, but after ``missing_timeout`` seconds
           without a valid sample it holds (``holding-missing``). A quaternion
-          within the tolerance is normalized.
+          within the tolerance is normalized. A masked entry of a
+          ``numpy.ma.MaskedArray`` is missing too (here and in :meth:`run`).
         """
         t = _time_stamp(t)
         self.step_into(t, self._leader_array(leader_state))
@@ -489,6 +490,7 @@ class Follower:
         """
         try:
             fits = leader_state.shape == self._state_shape and leader_state.dtype.kind in "fiu"
+            fits = fits and not isinstance(leader_state, np.ma.MaskedArray)  # its data would pass for the poses
         except AttributeError:
             fits = False
         if not fits:
@@ -559,6 +561,15 @@ class Follower:
 
         ``strict``: :meth:`step_into`'s rule, an ``ndarray`` is required (a :class:`TypeError` otherwise).
         """
+        if isinstance(leader_state, np.ma.MaskedArray):
+            if strict:
+                raise TypeError(
+                    "Follower.step_into takes a plain NumPy array, got a masked array: pass "
+                    "np.ma.filled(state.astype(float), np.nan) (a masked entry is then a missing sample), or use "
+                    "Follower.step"
+                )
+            # a masked entry is a missing sample, not the number stored under the mask
+            leader_state = np.ma.filled(np.ma.asarray(leader_state, dtype=float), np.nan)
         if strict and not isinstance(leader_state, np.ndarray):
             raise TypeError(
                 f"Follower.step_into takes the leader state as a NumPy array of shape {self._state_shape}, got "
@@ -1058,6 +1069,8 @@ class Follower:
         except (TypeError, ValueError):
             raise InputError(f"t must be a 1-D array of time stamps (seconds), got {repr(t)[:60]}") from None
         try:
+            if isinstance(states, np.ma.MaskedArray):  # a masked entry is a missing sample (as in step)
+                states = np.ma.filled(np.ma.asarray(states, dtype=float), np.nan)
             states = np.asarray(states, dtype=float)
         except (TypeError, ValueError):
             raise InputError(f"states must be a 2-D array of leader states, got {repr(states)[:60]}") from None
