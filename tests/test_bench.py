@@ -194,6 +194,10 @@ def test_targets_are_checked_where_measured():
     assert rows["soak.memory.traced_growth_bytes"]["met"] is False  # 1 MiB is not under 1 MiB
     assert rows["soak.memory.rss_growth_bytes"]["met"] is True
     assert rows["soak.p99_ratio"]["met"] is True
+    # the long stream's row names its length: 10 s with --quick, where start-up weighs more than in 60 s
+    results["follow_realtime"] = {"long": {"realtime_factor": 11.9, "stream_s": 10.0}}
+    row = {r["key"]: r for r in bench.check_targets(results)}["follow_realtime.long.realtime_factor"]
+    assert row["name"] == "coarm follow, 10 s stream (#6)" and row["met"] is False
 
 
 @pytest.mark.parametrize("scale", ["0", "1,x", ""])

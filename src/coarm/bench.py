@@ -1552,7 +1552,7 @@ TARGETS = (
     ("DMP speed-up vs movement-primitives (#5)", ("dmp_speedup_vs_movement_primitives",), ">=", 4.0, "x"),
     ("tick p99, recognition + follower (#6)", ("tick_us", "p99"), "<=", 150.0, "us"),
     ("coarm follow, steady 22 s stream (#6)", ("follow_realtime", "steady", "realtime_factor"), ">=", 20.0, "x"),
-    ("coarm follow, long stream (#6)", ("follow_realtime", "long", "realtime_factor"), ">=", 20.0, "x"),
+    ("coarm follow, {long} s stream (#6)", ("follow_realtime", "long", "realtime_factor"), ">=", 20.0, "x"),
     ("soak: traced heap growth (#7)", ("soak", "memory", "traced_growth_bytes"), "<", 2**20, "B"),
     ("soak: RSS growth (#7)", ("soak", "memory", "rss_growth_bytes"), "<", 2**20, "B"),
     ("soak: p99 last / first 10 % (#7)", ("soak", "p99_ratio"), "<=", 1.5, "x"),
@@ -1582,6 +1582,8 @@ def check_targets(results):
         if value is None:
             continue
         met = value <= bound if op == "<=" else value >= bound if op == ">=" else value < bound
+        if "{long}" in name:  # the long stream's length: 60 s, 10 s with --quick (start-up weighs more there)
+            name = name.format(long=f"{_lookup(results, ('follow_realtime', 'long', 'stream_s')):.0f}")
         rows.append({"name": name, "key": ".".join(path), "value": value, "op": op, "target": bound, "unit": unit,
                      "met": bool(met)})  # fmt: skip
     return rows
