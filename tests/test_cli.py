@@ -9,6 +9,7 @@ the real entry point.
 """
 
 import csv
+import json
 import os
 import re
 import subprocess
@@ -21,7 +22,7 @@ import pytest
 from coarm import cli
 from coarm.compiled import HAVE_NUMBA
 from coarm.geometry import POSE_CHANNELS
-from coarm.io import read_leader_stream, write_leader_stream_csv
+from coarm.io import read_demonstrations, read_leader_stream, write_leader_stream_csv
 from coarm.model import load
 from test_bad_input import REPO, assert_fails_cleanly, demos_file, run_coarm, set_cell, synthetic_set, write_lines
 
@@ -423,6 +424,44 @@ def test_evaluate_reads_real_data_before_the_suite(tmp_path, capsys):
     status, out, err = main(capsys, "evaluate", "--quick", "--peeling", tmp_path / "missing.mat")
     line = assert_error(status, err)
     assert "missing.mat" in line and out == ""
+
+
+def test_evaluate_on_your_own_demonstrations(files, tmp_path, capsys):
+    # leave-one-demonstration-out on any demonstration file coarm fit reads; no built-in suite
+    demos, _, _ = files
+    out_json = tmp_path / "own.json"
+    status, out, err = main(capsys, "evaluate", "--demos", demos, "--json", out_json)
+    assert status == 0, err
+    assert out.startswith(f"## Your demonstrations ({demos}): leave-one-demonstration-out")
+    assert "Follower on the built-in peg transfer" not in out
+    rows = {tuple(line.split()[:2]) for line in out.splitlines()}
+    labels = read_demonstrations(demos).labels
+    for group in [*labels, "overall"]:
+        for method in ("coarm", "coarm-blend", "baseline-mean-pose", "baseline-nearest-sample"):
+            assert (group, method) in rows, (group, method)
+    result = json.loads(out_json.read_text())["demos"]
+    assert result["data"]["demonstrations"] == len(labels) and result["protocol"].startswith("leave-one-demo")
+    overall = result["summary"]["overall"]["coarm"]
+    assert np.isfinite(overall["position_error_mm"]["median"]) and 0.0 <= overall["holding_fraction"] <= 1.0
+    assert sum(f"coarm evaluate: {label} held out: fitting on 2 demonstrations" in err for label in labels) == 3
+
+
+def test_evaluate_demos_refuses_what_it_cannot_do_in_one_line(files, tmp_path, capsys):
+    demos, _, _ = files
+    one = tmp_path / "one.csv"
+    lines = demos.read_text().splitlines()
+    first = lines[1].split(",")[0]
+    one.write_text("\n".join([lines[0], *[x for x in lines[1:] if x.split(",")[0] == first]]) + "\n")
+    for args, words in (
+        (["--demos", one], "a held-out evaluation needs at least two demonstrations, found 1"),
+        (["--demos", demos, "--quick"], "not with --quick"),
+        (["--demos", demos, "--jigsaws", tmp_path], "not with --jigsaws"),
+        (["--leader", "psm_right"], "--leader names what --demos reads"),
+        (["--demos", demos, "--leader", "nobody"], "nobody"),
+    ):
+        status, out, err = main(capsys, "evaluate", *args, "--json", tmp_path / "r.json")
+        assert words in assert_error(status, err, tmp_path / "r.json"), (args, err)
+        assert out == ""
 
 
 def test_outputs_that_must_not_be_written_are_refused_before_any_work(files, tmp_path, capsys):

@@ -145,8 +145,9 @@ def _task_from(args, default=None):
 def _read_demos(args):
     from .io import read_demonstrations
 
-    options = {"topics": args.topics, "rate": args.rate, "stamps": args.stamps, "variable": args.variable}
-    if args.exclude_users:
+    # coarm evaluate --demos has the arms and the format, not the format-specific options
+    options = {name: getattr(args, name, None) for name in ("topics", "rate", "stamps", "variable")}
+    if getattr(args, "exclude_users", None):
         options["exclude_users"] = [u.strip() for u in args.exclude_users.split(",") if u.strip()]
     return read_demonstrations(args.demos, task=_task_from(args), format=args.format, **options)
 
@@ -354,6 +355,18 @@ def _evaluate_args(p):
         help="also evaluate on a JIGSAWS task folder: leave-one-user-out (leave-one-trial-out where it holds one user)",
     )
     p.add_argument("--peeling", metavar="FILE", help="also evaluate on the peeling recordings (.mat)")
+    p.add_argument(
+        "--demos",
+        metavar="DEMOS",
+        help="evaluate on your own demonstrations instead of the built-in suite (anything coarm fit reads): "
+        "leave-one-demonstration-out, on the default settings",
+    )
+    from .io import READERS
+
+    p.add_argument("--format", default="auto", choices=["auto", *sorted(READERS)],
+                   help="--demos: input format, as for coarm fit (default: from the path)")  # fmt: skip
+    p.add_argument("--leader", help="--demos: leader arm(s), comma-separated (default: leader)")
+    p.add_argument("--follower", help="--demos: follower arm(s), comma-separated (default: follower)")
 
 
 def _write_json(path, document):
@@ -373,9 +386,25 @@ def _evaluate_run(args):
     # Check the outputs and read the real recordings first: bad input should fail in a second,
     # not after the built-in suite.
     if args.json:
-        check_output(args.json, inputs=[p for p in (args.jigsaws, args.peeling) if p])
+        check_output(args.json, inputs=[p for p in (args.jigsaws, args.peeling, args.demos) if p])
     if args.plots:
         check_output(args.plots, folder=True)
+    if not args.demos:
+        for flag, given in (
+            ("--leader", args.leader),
+            ("--follower", args.follower),
+            ("--format", args.format != "auto"),
+        ):
+            if given:
+                raise CoarmError(f"{flag} names what --demos reads: give --demos DEMOS")
+    else:
+        others = [flag for flag, given in (("--jigsaws", args.jigsaws), ("--peeling", args.peeling),
+                                           ("--plots", args.plots), ("--quick", args.quick)) if given]  # fmt: skip
+        if others:
+            raise CoarmError(
+                f"--demos evaluates your demonstrations instead of the built-in suite: not with {others[0]}"
+            )
+        return _evaluate_own(args)
     real = {}
     if args.jigsaws:
         real["jigsaws"] = evaluation.read_jigsaws_task(args.jigsaws)
@@ -411,6 +440,25 @@ def _evaluate_run(args):
         _say("evaluate", f"figures in {args.plots}")
     if args.json:
         _write_json(args.json, report)
+        _say("evaluate", f"wrote {args.json}")
+    return 0
+
+
+def _evaluate_own(args):
+    """``coarm evaluate --demos``: leave-one-demonstration-out on the user's recordings."""
+    from . import evaluation
+
+    demos = _read_demos(args)
+    if len(demos) < 2:
+        raise CoarmError(f"{args.demos}: a held-out evaluation needs at least two demonstrations, found {len(demos)}")
+    _say("evaluate", f"{len(demos)} demonstrations, {demos.n_samples} samples: each held out in turn")
+    result = evaluation.evaluate_demonstrations(demos, progress=lambda text: _say("evaluate", text), source=args.demos)
+    print(f"## Your demonstrations ({args.demos}): {result['protocol'].split(';')[0]}\n")
+    print("```")
+    print(evaluation.format_held_out(result["summary"]))
+    print("```")
+    if args.json:
+        _write_json(args.json, {"demos": result})
         _say("evaluate", f"wrote {args.json}")
     return 0
 

@@ -1141,6 +1141,90 @@ def evaluate_jigsaws(path, users=None, max_trials=None, max_seconds=None, settin
     return (result, records) if return_runs else result
 
 
+#: Follower variants of :func:`evaluate_demonstrations`, on coarm's default settings (a user's own
+#: recordings: what ``coarm fit`` would make of them, and the blend).
+OWN_VARIANTS = {
+    "coarm": {},
+    "coarm-blend": {"generalization": "blend"},
+}
+
+
+def evaluate_demonstrations(demos, settings=None, variants=None, rate=None, max_seconds=None, progress=None,
+                            source=None):  # fmt: skip
+    """Leave-one-demonstration-out on any demonstration set: how coarm would follow a new execution.
+
+    Each demonstration is held out in turn: a model is fitted to the others,
+    the held-out leader stream (at its own time stamps, or interpolated to
+    ``rate``) leads, and the follower's poses are compared at every tick with
+    what the held-out demonstration's follower did, next to the baselines
+    (:data:`BASELINES`). This is the question a user with recordings of their
+    own asks: a new execution by an operator the demonstrations cover.
+
+    Parameters
+    ----------
+    demos : DemonstrationSet
+        At least two demonstrations, each long enough to fit
+        (:func:`coarm.model.fit_min_samples`) once the others are the training set.
+    settings : Settings, optional
+        Default ``Settings()`` (what ``coarm fit`` uses).
+    variants : dict of str to dict, optional
+        Default :data:`OWN_VARIANTS`.
+    rate : float, optional
+        Control rate, Hz (default: each held-out demonstration's own samples).
+    max_seconds : float, optional
+        Run only the first seconds of each held-out demonstration.
+    progress : callable, optional
+        ``progress(text)``.
+    source : str, optional
+        Where the demonstrations came from (for the result's ``data``).
+
+    Returns
+    -------
+    dict
+        JSON-able: ``data``, ``protocol``, ``settings``, ``variants``,
+        ``summary`` (:func:`summarize_held_out`, one group per demonstration),
+        ``trials`` (per-demonstration medians), ``fit_seconds`` (per held-out
+        demonstration) and ``latency`` (per variant).
+
+    Raises
+    ------
+    InputError
+        Fewer than two demonstrations (nothing to hold out).
+    """
+    from .demonstrations import DemonstrationSet
+    from .model import Settings
+
+    base = Settings() if settings is None else settings
+    variants = OWN_VARIANTS if variants is None else variants
+    _need_two_trials(source or "demonstrations", len(demos))
+    records, fit_seconds = [], {}
+    for held in demos:
+        if progress is not None:
+            progress(f"{held.label} held out: fitting on {len(demos) - 1} demonstrations")
+        train = DemonstrationSet([d for d in demos if d is not held], demos.task)
+        recs = evaluate_held_out(train, [held], base, variants, rate, max_seconds, progress)
+        fit_seconds[held.label] = recs[0].pop("fit_seconds")
+        records += recs
+    return {
+        "data": {
+            "path": source,
+            "leaders": list(demos.task.leaders),
+            "followers": list(demos.task.followers),
+            "demonstrations": len(demos),
+            "samples": int(demos.n_samples),
+        },
+        "protocol": "leave-one-demonstration-out; every tick of every held-out demonstration; errors against its "
+        f"recorded {', '.join(demos.task.followers)} pose at that tick (position mm, full rotation angle degrees), "
+        "ticks pooled per demonstration and overall",
+        "settings": base.to_dict(),
+        "variants": variants,
+        "summary": summarize_held_out(records),
+        "trials": _json_records(records),
+        "fit_seconds": fit_seconds,
+        "latency": {m: _latency(records, m) for m in variants},
+    }
+
+
 def read_peeling_sequences(path):
     """The peeling recordings as the held-out evaluation reads them (two sequences at least).
 
