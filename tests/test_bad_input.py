@@ -578,11 +578,23 @@ def test_leader_time_going_back_or_repeating_is_kept(tmp_path, value):
     assert s.t[4] == float(value) and list(s.lines) == list(range(2, len(lines) + 1))
 
 
-def test_leader_zero_norm_quaternion(tmp_path):
+def test_leader_zero_norm_quaternion_is_a_missing_reading(tmp_path):
+    # a tracker's zeros on dropout: missing, as step() and the bag reader take them (the file was refused)
     path, lines = leader_file(tmp_path)
-    for c in ("qw", "qx", "qy", "qz"):
+    good = read_leader_stream(path)
+    for c in ("x", "y", "z", "qw", "qx", "qy", "qz"):
         set_cell(lines, 7, f"leader.{c}", "0")
-    expect_error(read_leader_stream, write_lines(path, lines), 7, "leader.qw", "zero", "missing reading")
+    s = read_leader_stream(write_lines(path, lines))
+    assert np.isnan(s.states[5]).all()
+    assert np.array_equal(np.delete(s.states, 5, axis=0), np.delete(good.states, 5, axis=0))
+
+
+def test_leader_zero_quaternions_throughout_are_a_column_mistake(tmp_path):
+    path, lines = leader_file(tmp_path)
+    for row in range(2, len(lines) + 1):
+        for c in ("qw", "qx", "qy", "qz"):
+            set_cell(lines, row, f"leader.{c}", "0")
+    expect_error(read_leader_stream, write_lines(path, lines), 2, "leader.qw", "zero", "missing reading")
 
 
 @pytest.mark.filterwarnings("error::RuntimeWarning")

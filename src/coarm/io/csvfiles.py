@@ -488,10 +488,11 @@ def read_leader_stream_csv(path, leaders=("leader",), unit_tolerance=UNIT_TOLERA
     """Read a leader stream: ``t`` and every leader arm's pose columns; other columns ignored.
 
     Missing readings (an empty cell, ``nan``, ``inf``, ``NA``) are kept as NaN: a
-    live stream drops samples and the controller must hold through them. Anything
-    else that is not a number is an error, and so is a quaternion that is zero or
-    not unit within ``unit_tolerance`` (one within it is normalized), as in a
-    demonstration. Time stamps are kept in file order, repeats and steps back
+    live stream drops samples and the controller must hold through them; an arm's
+    quaternion of zeros (a tracker's dropout) makes its whole pose in that row
+    missing, unless it is zero in every row (a column mistake: an error). Anything
+    else that is not a number is an error, and so is a quaternion not unit within
+    ``unit_tolerance`` (one within it is normalized), as in a demonstration. Time stamps are kept in file order, repeats and steps back
     included: the controller ignores such ticks and counts them.
 
     Parameters
@@ -554,6 +555,12 @@ def read_leader_stream_csv(path, leaders=("leader",), unit_tolerance=UNIT_TOLERA
         q = states[:, 7 * a + 3 : 7 * a + 7]  # a view: normalized in place
         with np.errstate(over="ignore"):  # a norm of 1e200 overflows to inf: refused below, without a warning
             norm = np.linalg.norm(q, axis=1)
+        dropped = norm == 0.0
+        if dropped.any() and not dropped.all():
+            # a tracker's zeros on dropout: a missing reading, as the controller takes it from the API or a
+            # bag (a quaternion of zeros throughout is a column mistake, refused below)
+            states[dropped, 7 * a : 7 * a + 7] = np.nan
+            norm[dropped] = np.nan
         off = np.abs(norm - 1.0) > unit_tolerance + NORM_SLACK  # False where a reading is missing (NaN)
         if off.any():
             i = int(np.flatnonzero(off)[0])
