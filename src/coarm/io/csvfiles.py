@@ -492,8 +492,9 @@ def read_leader_stream_csv(path, leaders=("leader",), unit_tolerance=UNIT_TOLERA
     quaternion of zeros (a tracker's dropout) makes its whole pose in that row
     missing, unless it is zero in every row (a column mistake: an error). Anything
     else that is not a number is an error, and so is a quaternion not unit within
-    ``unit_tolerance`` (one within it is normalized), as in a demonstration. Time stamps are kept in file order, repeats and steps back
-    included: the controller ignores such ticks and counts them.
+    ``unit_tolerance`` (one within it is normalized), as in a demonstration.
+    Time stamps are kept in file order, repeats and steps back included: the
+    controller ignores such ticks and counts them.
 
     Parameters
     ----------
