@@ -456,7 +456,7 @@ def test_evaluate_demos_refuses_what_it_cannot_do_in_one_line(files, tmp_path, c
         (["--demos", one], "a held-out evaluation needs at least two demonstrations, found 1"),
         (["--demos", demos, "--quick"], "not with --quick"),
         (["--demos", demos, "--jigsaws", tmp_path], "not with --jigsaws"),
-        (["--leader", "psm_right"], "--leader names what --demos reads"),
+        (["--leader", "psm_right"], "--leader is for what --demos reads"),
         (["--demos", demos, "--leader", "nobody"], "nobody"),
     ):
         status, out, err = main(capsys, "evaluate", *args, "--json", tmp_path / "r.json")

@@ -1251,3 +1251,40 @@ def test_ticks_coarse_against_a_short_task_never_carry_the_follower_past_the_lea
     run = model.follower().run(t, lead)
     assert np.max(run.phase - run.leader_phase) <= 1e-9
     assert run.phase[-1] == 1.0
+
+
+@pytest.mark.parametrize("hz", [30.0, 100.0])
+def test_a_follower_catching_up_brakes_so_as_not_to_overshoot_the_leader(hz):
+    # the follower waits for the leader's first motion, then catches up at up to 1/nu_min times its tempo;
+    # the rate comes back down only at its slew limit, and at 1.5x it ran on to 0.050 (30 Hz) and 0.023
+    # (100 Hz) of the task past the operator's true phase. The excess over the tempo is kept to what can be
+    # braked away within the gap (follower.catch_up_limit)
+    demos = _straight_task([((0.1, 0.0, 0.0), [(0.0, 0.0, 0.0), (0.0, 0.05, 0.0)]),
+                            ((0.0, 0.1, 0.0), [(0.15, 0.0, 0.0), (0.15, 0.05, 0.0)])])  # fmt: skip
+    model = fit(demos)
+    d = demos[0]
+    t = np.arange(0.0, 4.0 / 1.5 + 1.0, 1.0 / hz)
+    u = np.minimum(t * 1.5, 4.0)
+    lead = np.column_stack([np.interp(u, d.t, d.arms["leader"].pose[:, c]) for c in range(7)])
+    run = model.follower().run(t, lead)
+    assert np.max(run.phase - u / 4.0) < 0.018
+    assert run.phase[-1] == 1.0
+
+
+def test_catch_up_limit_is_the_braking_bound():
+    from coarm.follower import catch_up_limit
+
+    assert catch_up_limit(0.5, 0.5, 10.0, 1.0, 0.002, 8.0) == math.inf  # level: the speed law's business
+    assert catch_up_limit(0.4, 0.5, 10.0, 1.0, 0.002, 8.0) == math.inf  # ahead too
+    # behind by g = 1 s of demonstration: excess e with e^2/(2a) + e dt/2 = g, then e braked away at a in
+    # whole ticks covers no more than g
+    a, dt, g = 8.0, 0.002, 1.0
+    e = catch_up_limit(0.5, 0.4, 10.0, 1.0, dt, a) - 1.0
+    assert e * e / (2 * a) + e * dt / 2 == pytest.approx(g, rel=1e-12)
+    travel, rate = 0.0, e
+    while rate > 0.0:
+        travel += rate * dt
+        rate -= a * dt
+    assert travel <= g + a * dt * dt  # to within the slew of one tick
+    # a coarse tick: never more than the gap itself in one tick
+    assert catch_up_limit(0.41, 0.0, 0.3, 0.0, 0.22, 8.0) == pytest.approx(0.41 * 0.3 / 0.22)

@@ -825,3 +825,27 @@ def test_follow_to_a_bag_refuses_millisecond_stamps(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"{stream}:2: column t:" in err[0] and "milliseconds" in err[0], err
     assert not (tmp_path / "out").exists()
+
+
+def test_evaluate_demos_reads_bags_with_the_options_fit_has(tmp_path, capsys):
+    # coarm evaluate --demos had no --stamps (or --topics): the reader's error told the user to pass an
+    # option the command then refused; these bags' publishers left header.stamp unset
+    from coarm import cli
+
+    folder = tmp_path / "bags"
+    folder.mkdir()
+    for j in range(3):
+        ns = ORIGIN + np.arange(40) * 10_000_000
+        lead = [(int(s), _pose_msg(0, p)) for s, p in zip(ns, _random_poses(40, 40 + j))]
+        follow = [(int(s), _pose_msg(0, p)) for s, p in zip(ns, _random_poses(40, 50 + j))]
+        _raw_bag(folder / f"demo-{j}", {"/tool/pose": ("geometry_msgs/msg/PoseStamped", lead),
+                                        "/arm/pose": ("geometry_msgs/msg/PoseStamped", follow)})  # fmt: skip
+    args = ["evaluate", "--demos", str(folder), "--leader", "tool", "--follower", "arm",
+            "--topics", "tool=/tool/pose,arm=/arm/pose"]  # fmt: skip
+    capsys.readouterr()
+    assert cli.main(args) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "stamps" in err[0]
+    assert cli.main([*args, "--stamps", "receive"]) == 0, capsys.readouterr().err
+    out = capsys.readouterr().out
+    assert "leave-one-demonstration-out" in out and all(f"demo-{j}" in out for j in range(3))

@@ -119,15 +119,25 @@ def _fit_args(p):
     p.add_argument("-o", "--output", required=True, help="model file to write (.npz)")
     p.add_argument("--format", default="auto", choices=["auto", *sorted(READERS)],
                    help="input format (default: from the path)")  # fmt: skip
-    p.add_argument("--leader", help="leader arm(s), comma-separated (default: leader; JIGSAWS: psm_right)")
-    p.add_argument("--follower", help="follower arm(s), comma-separated (default: follower; JIGSAWS: psm_left)")
-    p.add_argument("--topics", help="rosbag2: ARM=/topic,ARM.CHANNEL=/topic[:joint],... (default: by name)")
-    p.add_argument("--rate", type=float, help="JIGSAWS / peeling sample rate, Hz (defaults 30 / 100)")
-    p.add_argument("--exclude-users", help="JIGSAWS: users left out, e.g. B,C")
-    p.add_argument("--stamps", choices=["header", "receive"],
-                   help="rosbag2: message time: header.stamp (default) or when the bag received it")  # fmt: skip
-    p.add_argument("--variable", help="peeling .mat: the variable holding the recordings (default: the one there is)")
+    _demonstration_options(p)
     _add_settings(p, ("database", "recognition", "dmp", "follower"), "model settings")
+
+
+#: What the demonstration readers take beyond the path and its format (coarm fit; coarm evaluate --demos).
+_READER_OPTIONS = ("leader", "follower", "topics", "rate", "exclude_users", "stamps", "variable")
+
+
+def _demonstration_options(p, prefix=""):
+    """The options of reading demonstrations: arms, and each format's own (``prefix`` starts their help)."""
+    p.add_argument("--leader", help=f"{prefix}leader arm(s), comma-separated (default: leader; JIGSAWS: psm_right)")
+    p.add_argument("--follower",
+                   help=f"{prefix}follower arm(s), comma-separated (default: follower; JIGSAWS: psm_left)")  # fmt: skip
+    p.add_argument("--topics", help=f"{prefix}rosbag2: ARM=/topic,ARM.CHANNEL=/topic[:joint],... (default: by name)")
+    p.add_argument("--rate", type=float, help=f"{prefix}JIGSAWS / peeling sample rate, Hz (defaults 30 / 100)")
+    p.add_argument("--exclude-users", help=f"{prefix}JIGSAWS: users left out, e.g. B,C")
+    stamps = f"{prefix}rosbag2: message time: header.stamp (default) or when the bag received it"
+    p.add_argument("--stamps", choices=["header", "receive"], help=stamps)
+    p.add_argument("--variable", help=f"{prefix}peeling .mat: the variable holding the recordings (default: the one)")
 
 
 def _task_from(args, default=None):
@@ -145,9 +155,8 @@ def _task_from(args, default=None):
 def _read_demos(args):
     from .io import read_demonstrations
 
-    # coarm evaluate --demos has the arms and the format, not the format-specific options
-    options = {name: getattr(args, name, None) for name in ("topics", "rate", "stamps", "variable")}
-    if getattr(args, "exclude_users", None):
+    options = {"topics": args.topics, "rate": args.rate, "stamps": args.stamps, "variable": args.variable}
+    if args.exclude_users:
         options["exclude_users"] = [u.strip() for u in args.exclude_users.split(",") if u.strip()]
     return read_demonstrations(args.demos, task=_task_from(args), format=args.format, **options)
 
@@ -365,8 +374,7 @@ def _evaluate_args(p):
 
     p.add_argument("--format", default="auto", choices=["auto", *sorted(READERS)],
                    help="--demos: input format, as for coarm fit (default: from the path)")  # fmt: skip
-    p.add_argument("--leader", help="--demos: leader arm(s), comma-separated (default: leader)")
-    p.add_argument("--follower", help="--demos: follower arm(s), comma-separated (default: follower)")
+    _demonstration_options(p, prefix="--demos: ")
 
 
 def _write_json(path, document):
@@ -390,13 +398,10 @@ def _evaluate_run(args):
     if args.plots:
         check_output(args.plots, folder=True)
     if not args.demos:
-        for flag, given in (
-            ("--leader", args.leader),
-            ("--follower", args.follower),
-            ("--format", args.format != "auto"),
-        ):
-            if given:
-                raise CoarmError(f"{flag} names what --demos reads: give --demos DEMOS")
+        given = [name for name in _READER_OPTIONS if getattr(args, name) is not None]
+        if given or args.format != "auto":
+            flag = "--" + (given[0].replace("_", "-") if given else "format")
+            raise CoarmError(f"{flag} is for what --demos reads: give --demos DEMOS")
     else:
         others = [flag for flag, given in (("--jigsaws", args.jigsaws), ("--peeling", args.peeling),
                                            ("--plots", args.plots), ("--quick", args.quick)) if given]  # fmt: skip

@@ -627,14 +627,14 @@ class Follower:
         s = self.settings
         if dt <= 0.0:
             return
-        if target > 0.0:
-            target = min(target, catch_up_limit(self._leader_phase, self.dmp.progress,
-                                                self._durations[self.dmp.demo], rec.rate, dt))  # fmt: skip
         lin, ang = self.dmp.path_speed()
         rate = self._rate
         step = s.rate_slew * dt
         if s.max_linear_acceleration > 0.0 and lin > 0.0:
             step = min(step, s.max_linear_acceleration * dt / lin)
+        if target > 0.0 and s.speed_adaptation:  # part of the speed law (the ablation without it runs at 1)
+            target = min(target, catch_up_limit(self._leader_phase, self.dmp.progress,
+                                                self._durations[self.dmp.demo], rec.rate, dt, step / dt))  # fmt: skip
         if target > rate + step:
             rate += step
         elif target < rate - step:
@@ -1098,15 +1098,19 @@ def _time_stamp(t):
     raise InputError(f"time stamp t must be one real number (seconds), got {got}")
 
 
-def catch_up_limit(leader_phase, progress, duration, tempo, dt):
-    """The highest rate at which a follower behind the leader does not pass it in a tick.
+def catch_up_limit(leader_phase, progress, duration, tempo, dt, deceleration):
+    """The highest rate at which a follower behind the leader can still stop short of passing it.
 
-    The speed law's catch-up gain (up to ``1 / nu_min``) is meant for ticks that
-    move the phase a little; over a tick long against the demonstration (a
-    coarse stream, a short task) it would carry the follower past the leader in
-    one step: a 0.22 s tick of a 0.3 s task took it from phase 0 to 1 with the
-    leader at 0.41. It goes no further than where the leader will be at the
-    end of the tick, at its tempo.
+    The speed law's catch-up gain (up to ``1 / nu_min``) takes the rate above
+    the leader's tempo; the rate comes back down no faster than its slew
+    limit, so a follower that catches up at full gain runs on past the leader
+    while it slows (measured: 0.107 of the task ahead after a switch, 0.044
+    after a slow start at 1.5x). The excess over the tempo is therefore kept
+    to what can be braked away within the gap: ``e^2 / (2 a) + e dt / 2 <= g``
+    (``g`` demonstration seconds behind, ``a`` the deceleration, the second
+    term the tick's own travel), and within one tick's travel of the gap (a
+    0.22 s tick of a 0.3 s task took the follower from phase 0 to 1 with the
+    leader at 0.41).
 
     Parameters
     ----------
@@ -1118,6 +1122,8 @@ def catch_up_limit(leader_phase, progress, duration, tempo, dt):
         The leader's tempo, demonstration seconds per second.
     dt : float
         The tick, seconds (> 0).
+    deceleration : float
+        How fast the rate can come down, 1/s (the slew limit this tick).
 
     Returns
     -------
@@ -1126,7 +1132,10 @@ def catch_up_limit(leader_phase, progress, duration, tempo, dt):
         slows it there).
     """
     behind = (leader_phase - progress) * duration
-    return behind / dt + tempo if behind > 0.0 else math.inf
+    if behind <= 0.0:
+        return math.inf
+    half = 0.5 * deceleration * dt
+    return tempo + min(behind / dt, math.sqrt(2.0 * deceleration * behind + half * half) - half)
 
 
 def follower_path_arc(dmps):

@@ -693,13 +693,16 @@ class BlendFollower(Follower):
                         target = max(r + max(r, s.catch_up_floor) * (gain - 1.0), 0.0)
                     else:
                         target = gain
-                    target = min(target, catch_up_limit(self.aligner.time[j] / self.durations[j], integ.progress,
-                                                        self.durations[j], self.aligner.tempo[j], dt))  # fmt: skip
             lin, ang = integ.path_speed()
             rate = self._rates[j]
             step = s.rate_slew * dt
             if s.max_linear_acceleration > 0.0 and lin > 0.0:
                 step = min(step, s.max_linear_acceleration * dt / lin)
+            if following and s.speed_adaptation:  # the speed law's braking bound (follower.catch_up_limit)
+                tau = self.durations[j]
+                limit = catch_up_limit(self.aligner.time[j] / tau, integ.progress, tau, self.aligner.tempo[j], dt,
+                                       step / dt)  # fmt: skip
+                target = min(target, limit)
             rate = min(max(target, rate - step), rate + step)
             rate = min(rate, self._rate_limit(lin, ang))
             self._rates[j] = rate
