@@ -1288,3 +1288,38 @@ def test_catch_up_limit_is_the_braking_bound():
     assert travel <= g + a * dt * dt  # to within the slew of one tick
     # a coarse tick: never more than the gap itself in one tick
     assert catch_up_limit(0.41, 0.0, 0.3, 0.0, 0.22, 8.0) == pytest.approx(0.41 * 0.3 / 0.22)
+
+
+def _fanning_task(rate=100.0, duration=5.0, rest=0.3):
+    """Two demonstrations whose leaders rest together, then part (0 and 19 degrees apart); their followers
+    start 20 cm apart and run opposite ways."""
+    t = np.arange(int(duration * rate) + 1) / rate
+    u = np.clip((t - rest) / (duration - 2 * rest), 0.0, 1.0)
+    s = u * u * (3.0 - 2.0 * u)
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1))
+    out = []
+    for k, (lead_dir, start, follow_dir) in enumerate([(0.0, (0.5, 0.0, 0.1), 0.0), (0.33, (0.7, 0.0, 0.06), np.pi)]):
+        ld = np.array([np.cos(lead_dir), np.sin(lead_dir), 0.2])
+        fd = np.array([np.cos(follow_dir), np.sin(follow_dir), -0.1])
+        leader = np.array([0.0, 0.0, 0.1]) + 0.25 * s[:, None] * ld / np.linalg.norm(ld)
+        follower = np.asarray(start) + 0.2 * s[:, None] * fd / np.linalg.norm(fd)
+        arms = {"leader": ArmTrajectory(np.column_stack([leader, q])),
+                "follower": ArmTrajectory(np.column_stack([follower, q]))}  # fmt: skip
+        out.append(Demonstration(f"d{k}", t, arms))
+    return DemonstrationSet(out)
+
+
+def test_a_tie_holds_on_the_demonstration_it_was_on_and_does_not_move():
+    # while the shared start is ambiguous the follower holds; it was switched to the runner-up on a tie,
+    # and its command moved off demonstration 0's path toward demonstration 1's while reported as holding
+    demos = _fanning_task()
+    model = fit(demos)
+    d = demos[0]
+    t = np.arange(int(6.0 * 100)) / 100
+    lead = np.column_stack([np.interp(t, d.t, d.arms["leader"].pose[:, c]) for c in range(7)])
+    run = model.follower().run(t, lead)
+    held = run.status == FOLLOWER_STATUS.index("holding-ambiguous")
+    assert held.any() and np.all(run.demo == 0)
+    start = d.arms["follower"].pose[0, :3]
+    assert np.max(np.linalg.norm(run.poses[held, 0, :3] - start, axis=1)) < 1e-9
+    assert np.linalg.norm(run.poses[-1, 0, :3] - d.arms["follower"].pose[-1, :3]) < 1e-3

@@ -468,11 +468,14 @@ class Follower:
         status = self._safety_status(rec, t)
         if status == FOLLOWING:
             if rec.updated:
-                if rec.demo != dmp.demo or not self._started:
-                    self._switch(rec)
-                self._started = True
                 if self._ambiguous(rec):
+                    # wait rather than guess, on the demonstration it was on: switching to a guess would set
+                    # the command converging onto that guess's path while it waits
                     status = HOLDING_AMBIGUOUS
+                else:
+                    if rec.demo != dmp.demo or not self._started:
+                        self._switch(rec)
+                    self._started = True
             elif self._status == HOLDING_AMBIGUOUS:
                 status = HOLDING_AMBIGUOUS
         self._status = status
