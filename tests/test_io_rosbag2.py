@@ -849,3 +849,26 @@ def test_evaluate_demos_reads_bags_with_the_options_fit_has(tmp_path, capsys):
     assert cli.main([*args, "--stamps", "receive"]) == 0, capsys.readouterr().err
     out = capsys.readouterr().out
     assert "leave-one-demonstration-out" in out and all(f"demo-{j}" in out for j in range(3))
+
+
+def test_a_follower_topics_hole_or_early_end_is_noted_for_the_fit_to_warn_of(tmp_path, simple_bag):
+    # resampled onto the first leader's stamps, a 3 s hole in the follower topic was bridged in a straight
+    # line and a follower topic stopping at 1 s cut a 5 s demonstration to 1 s, both without a word (the
+    # same hole in the leader topic is in the demonstration's stamps, and warned of)
+    from coarm.model import fit_warnings
+
+    ns = ORIGIN + np.arange(500) * 10_000_000
+    t = (ns - ORIGIN) / 1e9
+    lead = [(int(s), _pose_msg(int(s), p)) for s, p in zip(ns, _random_poses(500, 61))]
+    follow = [(int(s), _pose_msg(int(s), p)) for s, p in zip(ns, _random_poses(500, 62))]
+    hole = [m for m, ti in zip(follow, t) if not 1.0 < ti < 4.0]
+    early = [m for m, ti in zip(follow, t) if ti <= 1.0]
+    for name, msgs, words in (("hole", hole, ["follower (/follower/pose) has no message for 3", "straight line"]),
+                              ("early", early, ["the topics cover 1 s together of the 4.99 s", "cut"])):  # fmt: skip
+        bag = _raw_bag(tmp_path / name, {"/leader/pose": ("geometry_msgs/msg/PoseStamped", lead),
+                                         "/follower/pose": ("geometry_msgs/msg/PoseStamped", msgs)})  # fmt: skip
+        demos = read_rosbag2(bag)
+        (note,) = demos[0].notes
+        assert all(w in note for w in words), note
+        assert any(note in w and f"demo {name!r}" in w for w in fit_warnings(demos)), fit_warnings(demos)
+    assert read_rosbag2(simple_bag)[0].notes == ()

@@ -205,6 +205,10 @@ class Demonstration:
         File the demonstration was read from, for error messages.
     lines : ndarray of int, shape (n,), optional
         Line of ``source`` each sample came from (header = line 1).
+    notes : tuple of str, optional
+        What the reader found that a fit should warn of, one sentence each (a
+        bag's follower topic with a hole the resampling bridges, topics that end
+        early and cut the demonstration): :func:`coarm.model.fit_warnings` reports them.
     """
 
     label: str
@@ -212,6 +216,7 @@ class Demonstration:
     arms: dict
     source: str | None = None
     lines: np.ndarray | None = None
+    notes: tuple = ()
 
     @property
     def n_samples(self):
@@ -386,7 +391,7 @@ def validate_demonstration(
             scalars[key] = v
         arms[name] = ArmTrajectory(pose=pose, scalars=scalars)
     lines = None if demo.lines is None else np.asarray(demo.lines, dtype=np.int64)
-    return Demonstration(str(demo.label), t, arms, source=demo.source, lines=lines)
+    return Demonstration(str(demo.label), t, arms, source=demo.source, lines=lines, notes=tuple(demo.notes))
 
 
 class DemonstrationSet:

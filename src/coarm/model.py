@@ -475,8 +475,10 @@ def fit_warnings(demos, settings=None):
     positions spanning more than :data:`WORKSPACE_SPAN` (millimetres?), and a
     step between samples of more than :data:`HOLE_FACTOR` median periods and
     ``max_gap`` (a hole in the recording, which the fit bridges in a straight line),
-    and a leader that never moves as fast as ``tempo_speed`` (no follower of
-    the model would move).
+    a leader that never moves as fast as ``tempo_speed`` (the follower would
+    only creep after the leader's phase), and what the reader noted
+    (:attr:`Demonstration.notes <coarm.demonstrations.Demonstration>`: a bag
+    topic's hole, bridged in a straight line; topics that cut the demonstration short).
 
     Parameters
     ----------
@@ -515,6 +517,8 @@ def fit_warnings(demos, settings=None):
         if steps[i] > max(HOLE_FACTOR * period, max_gap):
             note("hole", f"{at(d, i + 1)}demo {d.label!r} has a hole of {steps[i]:.4g} s between samples (median "
                  f"{period:.3g} s): the fit bridges it in a straight line")  # fmt: skip
+        for k, sentence in enumerate(d.notes):  # what the reader saw that the samples no longer show
+            note(("reader", sentence.split(" ", 1)[0], k), f"{at(d, 0)}demo {d.label!r}: {sentence}")
     # the operator's pace is measured where the demonstrated leader moves at least tempo_speed: a task whose
     # leader never does can be fitted, but no follower of it moves (a leader copied from the wrong arm?)
     rs, ds = settings.recognition, settings.database

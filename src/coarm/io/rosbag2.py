@@ -625,6 +625,7 @@ def _read_synchronized(path, arms, tm, stamps, unit_tolerance=UNIT_TOLERANCE, mi
             f"the topics do not overlap in time for two samples of {tm.arms[arms[0]]} ({described})", file=path
         )
     t_ns = base_t[keep]
+    notes = _resampling_notes(streams, tm, arms, base_t, t_ns)
     poses = {}
     for a in arms:
         st, v = streams[tm.arms[a]]
@@ -635,7 +636,51 @@ def _read_synchronized(path, arms, tm, stamps, unit_tolerance=UNIT_TOLERANCE, mi
     for (a, c), (t, j) in tm.scalars.items():
         st, v = streams[(t, j)]
         scalars[(a, c)] = resample(st, v, t_ns)[:, 0]
-    return t_ns, poses, scalars
+    return t_ns, poses, scalars, notes
+
+
+#: A step between a topic's messages longer than this many of its median periods, and than
+#: :data:`BRIDGED_GAP`, is a hole the resampling bridges in a straight line (as coarm.model.HOLE_FACTOR).
+TOPIC_HOLE_FACTOR = 10.0
+#: Seconds: the default ``max_gap`` a leader stream may leave between ticks.
+BRIDGED_GAP = 0.25
+
+
+def _resampling_notes(streams, tm, arms, base_t, t_ns):
+    """What resampling onto the first leader's stamps did that a fit should warn of, one sentence each.
+
+    The first leader's own holes are in the demonstration's time stamps (the
+    fit finds them there); another topic's are bridged in a straight line and
+    would not show, nor would topics that end before it (the demonstration is cut
+    to the span every topic covers).
+    """
+    notes = []
+    names = {tm.arms[a]: a for a in arms}
+    names.update({key: f"{a}.{c}" for (a, c), key in tm.scalars.items()})
+    first = tm.arms[arms[0]]
+    for key, (st, _) in streams.items():
+        if key == first or len(st) < 3:
+            continue
+        inside = st[(st >= t_ns[0]) & (st <= t_ns[-1])]
+        if len(inside) < 2:
+            continue
+        steps = np.diff(inside)
+        i = int(np.argmax(steps))
+        period = float(np.median(np.diff(st)))
+        if steps[i] > max(TOPIC_HOLE_FACTOR * period, BRIDGED_GAP * _NS):
+            topic = key if isinstance(key, str) else key[0]
+            notes.append(
+                f"{names.get(key, topic)} ({topic}) has no message for {steps[i] / _NS:.3g} s from "
+                f"{(inside[i] - t_ns[0]) / _NS:.3g} s (median period {period / _NS:.3g} s): resampled onto "
+                f"{first}, the gap is bridged in a straight line"
+            )
+    kept, whole = float(t_ns[-1] - t_ns[0]) / _NS, float(base_t[-1] - base_t[0]) / _NS
+    if whole - kept > max(TOPIC_HOLE_FACTOR * float(np.median(np.diff(base_t))) / _NS, BRIDGED_GAP):
+        notes.append(
+            f"the topics cover {kept:.3g} s together of the {whole:.3g} s {first} spans: the demonstration is "
+            "cut to that (a topic that starts late or stops early)"
+        )
+    return tuple(notes)
 
 
 def read_rosbag2(
@@ -689,10 +734,10 @@ def read_rosbag2(
     check_topic_keys(tm, task.arms)
     demos = []
     for label, bag in rosbag2_bags(path):
-        t_ns, poses, scalars = _read_synchronized(bag, task.arms, tm, stamps, unit_tolerance)
+        t_ns, poses, scalars, notes = _read_synchronized(bag, task.arms, tm, stamps, unit_tolerance)
         arms = {a: ArmTrajectory(poses[a], {c: v for (arm, c), v in scalars.items() if arm == a}) for a in task.arms}
         t = (t_ns - t_ns[0]) / _NS
-        demos.append(Demonstration(label, t, arms, source=bag))
+        demos.append(Demonstration(label, t, arms, source=bag, notes=notes))
     return DemonstrationSet(demos, task, min_samples=min_samples, unit_tolerance=unit_tolerance)
 
 
@@ -735,7 +780,7 @@ def read_rosbag2_leader_stream(path, leaders=("leader",), topics=None, arm_topic
     tm = topic_map(topics, arm_topics)
     if tm is not None:
         tm = TopicMap(tm.arms, {})
-    t_ns, poses, _ = _read_synchronized(bag, leaders, tm, stamps, missing_ok=True)
+    t_ns, poses, _, _ = _read_synchronized(bag, leaders, tm, stamps, missing_ok=True)
     states = np.concatenate([poses[a] for a in leaders], axis=1)
     origin = int(t_ns[0])
     return BagLeaderStream(
