@@ -493,7 +493,8 @@ class Follower:
         """
         try:
             fits = leader_state.shape == self._state_shape and leader_state.dtype.kind in "fiu"
-            fits = fits and not isinstance(leader_state, np.ma.MaskedArray)  # its data would pass for the poses
+            # a masked array's data would pass for the poses (the class test first: a plain array is the rule)
+            fits = fits and (leader_state.__class__ is np.ndarray or not isinstance(leader_state, np.ma.MaskedArray))
         except AttributeError:
             fits = False
         if not fits:
@@ -636,8 +637,14 @@ class Follower:
         if s.max_linear_acceleration > 0.0 and lin > 0.0:
             step = min(step, s.max_linear_acceleration * dt / lin)
         if target > 0.0 and s.speed_adaptation:  # part of the speed law (the ablation without it runs at 1)
-            target = min(target, catch_up_limit(self._leader_phase, self.dmp.progress,
-                                                self._durations[self.dmp.demo], rec.rate, dt, step / dt))  # fmt: skip
+            dmp = self.dmp
+            behind = (self._leader_phase - dmp.progress) * self._durations[dmp.demo]
+            if behind > 0.0:
+                # catch_up_limit(leader_phase, progress, tau, tempo, dt, step / dt), inline: it runs every tick
+                half = 0.5 * step
+                excess = min(behind / dt, math.sqrt(2.0 * step * behind / dt + half * half) - half)
+                if target > rec.rate + excess:
+                    target = rec.rate + excess
         if target > rate + step:
             rate += step
         elif target < rate - step:
