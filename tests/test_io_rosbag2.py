@@ -872,3 +872,19 @@ def test_a_follower_topics_hole_or_early_end_is_noted_for_the_fit_to_warn_of(tmp
         assert all(w in note for w in words), note
         assert any(note in w and f"demo {name!r}" in w for w in fit_warnings(demos)), fit_warnings(demos)
     assert read_rosbag2(simple_bag)[0].notes == ()
+
+
+def test_a_topic_map_that_leaves_out_a_channel_found_by_name_is_noted(simple_bag):
+    # without a map /follower/grasper is read by its name; with a map naming only the poses it was
+    # dropped without a word (the model had no follower.grasper)
+    from coarm.model import fit_warnings
+
+    assert read_rosbag2(simple_bag)[0].notes == ()
+    demos = read_rosbag2(simple_bag, topics="leader=/leader/pose,follower=/follower/pose")
+    assert "follower.grasper" not in demos[0].arms["follower"].scalars
+    (note,) = demos[0].notes
+    assert note.startswith("/follower/grasper is not read") and "follower.grasper=/follower/grasper" in note
+    assert any(note in w for w in fit_warnings(demos))
+    full = read_rosbag2(simple_bag, topics="leader=/leader/pose,follower=/follower/pose,"
+                        "follower.grasper=/follower/grasper")  # fmt: skip
+    assert full[0].notes == () and "grasper" in full[0].arms["follower"].scalars

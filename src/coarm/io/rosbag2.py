@@ -532,8 +532,7 @@ def _discover(path, reader, arms):
         return [p.lower() for p in topic.strip("/").split("/")]
 
     pose_topics = [t for t, m in types.items() if m & set(POSE_TYPES)]
-    scalar_topics = [t for t, m in types.items() if m & set(SCALAR_TYPES)]
-    found_arms, found_scalars = {}, {}
+    found_arms = {}
     for arm in arms:
         cands = sorted(t for t in pose_topics if arm.lower() in parts(t))
         if len(cands) != 1:
@@ -543,13 +542,19 @@ def _discover(path, reader, arms):
                 why = f"no pose topic names arm {arm!r} (pose topics: {', '.join(sorted(pose_topics)) or 'none'})"
             raise InputError(f"{why}; give the topics, e.g. --topics {arm}=/{arm}/pose", file=path)
         found_arms[arm] = cands[0]
-        for t in sorted(scalar_topics):
-            p = parts(t)
-            if arm.lower() in p[:-1]:
+    return TopicMap(found_arms, _scalars_by_name(types, arms))
+
+
+def _scalars_by_name(types, arms):
+    """``{(arm, channel): (topic, None)}``: the scalar topics ``/.../ARM/.../CHANNEL`` of a bag's topics."""
+    found = {}
+    for arm in arms:
+        for t in sorted(t for t, m in types.items() if m & set(SCALAR_TYPES)):
+            if arm.lower() in [p.lower() for p in t.strip("/").split("/")][:-1]:
                 channel = t.strip("/").split("/")[-1]
-                if re.match(r"^[A-Za-z_][A-Za-z0-9_\-]*$", channel) and (arm, channel) not in found_scalars:
-                    found_scalars[(arm, channel)] = (t, None)
-    return TopicMap(found_arms, found_scalars)
+                if re.match(r"^[A-Za-z_][A-Za-z0-9_\-]*$", channel) and (arm, channel) not in found:
+                    found[(arm, channel)] = (t, None)
+    return found
 
 
 def _check_map(tm, arms, path):
@@ -605,9 +610,19 @@ def _read_synchronized(path, arms, tm, stamps, unit_tolerance=UNIT_TOLERANCE, mi
     poses : dict of arm to ndarray, shape (n, 7)
     scalars : dict of (arm, channel) to ndarray, shape (n,)
     """
+    unread = ()
     with _open_reader(path) as reader:
         if tm is None:
             tm = _discover(path, reader, arms)
+        else:
+            # a map names its topics: scalar topics it leaves out are not read, where without one they would be
+            mapped = {t for t, _ in tm.scalars.values()}
+            by_name = _scalars_by_name(_bag_topics(reader)[0], arms)
+            unread = tuple(
+                f"{t} is not read (the topics given do not name it; {a}.{c}={t} would read it as channel {a}.{c})"
+                for (a, c), (t, _) in sorted(by_name.items())
+                if t not in mapped and (a, c) not in tm.scalars
+            )
         _check_map(tm, arms, path)
         requests = [_Request(tm.arms[a], "pose", a) for a in arms]
         requests += [_Request(t, "scalar", f"{a}.{c}", j) for (a, c), (t, j) in tm.scalars.items()]
@@ -625,7 +640,7 @@ def _read_synchronized(path, arms, tm, stamps, unit_tolerance=UNIT_TOLERANCE, mi
             f"the topics do not overlap in time for two samples of {tm.arms[arms[0]]} ({described})", file=path
         )
     t_ns = base_t[keep]
-    notes = _resampling_notes(streams, tm, arms, base_t, t_ns)
+    notes = unread + _resampling_notes(streams, tm, arms, base_t, t_ns)
     poses = {}
     for a in arms:
         st, v = streams[tm.arms[a]]
