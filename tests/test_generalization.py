@@ -1,11 +1,14 @@
 """Statistical generalization: the online demonstration aligner and the blending follower."""
 
+import contextlib
+from unittest import mock
+
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from coarm import Task
+from coarm import Task, generalization
 from coarm.compiled import HAVE_NUMBA
 from coarm.demonstrations import ArmTrajectory, Demonstration, DemonstrationSet
 from coarm.evaluation import score_run
@@ -85,30 +88,45 @@ def test_unbanded_alignment_is_the_offline_open_end_dtw(backend, seed):
             assert aligner.time[j] == pytest.approx(d.elapsed[best])
 
 
-@pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed")
+@contextlib.contextmanager
+def _loop_aligner(database, period, horizon):
+    """The aligner on its loop kernels: compiled where numba is installed, else the same loops run as Python.
+
+    Without numba there is no compiled path to choose, but the loops it would compile are still the code
+    under test: they are patched in for the kernels, and the aligner set to take them.
+    """
+    if HAVE_NUMBA:
+        yield DemonstrationAligner(database, period, horizon, backend="numba")
+        return
+    loops = {"_BAND_KERNEL": generalization._band_geometry, "_DP_KERNEL": generalization._align_dp}
+    with mock.patch.multiple(generalization, **loops):
+        aligner = DemonstrationAligner(database, period, horizon, backend="numpy")
+        aligner.backend = "numba"  # the loop path of update()
+        yield aligner
+
+
 @given(seed=st.integers(0, 2**16), horizon=st.floats(0.02, 0.6), steps=st.integers(1, 4))
 def test_compiled_alignment_matches_numpy(seed, horizon, steps):
     demos = _random_set(seed % 7)
     model = _cached_model(seed % 7, demos)
     rng = np.random.default_rng(seed)
     a = DemonstrationAligner(model.database, model.sample_period, horizon, backend="numpy")
-    b = DemonstrationAligner(model.database, model.sample_period, horizon, backend="numba")
     path = demos[int(rng.integers(0, 3))].state(("leader",))
     idx = np.clip(np.cumsum(rng.integers(0, steps, 50)), 0, len(path) - 1)
-    for i, y in enumerate(path[idx]):
-        y = y.copy()
-        y[:3] += rng.normal(0, 3e-3, 3)
-        if rng.random() < 0.3:
-            y[3:] *= -1.0  # the sign of a quaternion never matters
-        # a slow stream's several periods per update, and now and then an open begin (after a drop-out)
-        steps, open_begin = int(rng.integers(1, 4)), bool(rng.random() < 0.1)
-        a.update(y, 0.02 * i, steps, open_begin)
-        b.update(y, 0.02 * i, steps, open_begin)
-        assert np.allclose(a.cost, b.cost, rtol=1e-12, atol=1e-15)
-        assert np.array_equal(a.time, b.time) and np.array_equal(a.tempo, b.tempo)
+    with _loop_aligner(model.database, model.sample_period, horizon) as b:
+        for i, y in enumerate(path[idx]):
+            y = y.copy()
+            y[:3] += rng.normal(0, 3e-3, 3)
+            if rng.random() < 0.3:
+                y[3:] *= -1.0  # the sign of a quaternion never matters
+            # a slow stream's several periods per update, and now and then an open begin (after a drop-out)
+            steps, open_begin = int(rng.integers(1, 4)), bool(rng.random() < 0.1)
+            a.update(y, 0.02 * i, steps, open_begin)
+            b.update(y, 0.02 * i, steps, open_begin)
+            assert np.allclose(a.cost, b.cost, rtol=1e-12, atol=1e-15)
+            assert np.array_equal(a.time, b.time) and np.array_equal(a.tempo, b.tempo)
 
 
-@pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed")
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_compiled_alignment_matches_numpy_with_two_leader_arms(seed):
     # the compiled path sums each arm's position and orientation terms apart from NumPy's arc cosines
@@ -116,16 +134,16 @@ def test_compiled_alignment_matches_numpy_with_two_leader_arms(seed):
     model = fit(demos)
     rng = np.random.default_rng(seed)
     a = DemonstrationAligner(model.database, model.sample_period, 0.3, backend="numpy")
-    b = DemonstrationAligner(model.database, model.sample_period, 0.3, backend="numba")
-    path = demos[1].state(("left", "right"))
-    idx = np.clip(np.cumsum(rng.integers(0, 3, 50)), 0, len(path) - 1)
-    for i, y in enumerate(path[idx]):
-        y = y.copy()
-        y[[0, 7]] += rng.normal(0, 3e-3, 2)
-        a.update(y, 0.02 * i)
-        b.update(y, 0.02 * i)
-        assert np.allclose(a.cost, b.cost, rtol=1e-12, atol=1e-15)
-        assert np.array_equal(a.time, b.time) and np.array_equal(a.tempo, b.tempo)
+    with _loop_aligner(model.database, model.sample_period, 0.3) as b:
+        path = demos[1].state(("left", "right"))
+        idx = np.clip(np.cumsum(rng.integers(0, 3, 50)), 0, len(path) - 1)
+        for i, y in enumerate(path[idx]):
+            y = y.copy()
+            y[[0, 7]] += rng.normal(0, 3e-3, 2)
+            a.update(y, 0.02 * i)
+            b.update(y, 0.02 * i)
+            assert np.allclose(a.cost, b.cost, rtol=1e-12, atol=1e-15)
+            assert np.array_equal(a.time, b.time) and np.array_equal(a.tempo, b.tempo)
     assert a.updates == b.updates == len(idx)
 
 

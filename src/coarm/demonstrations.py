@@ -31,6 +31,9 @@ UNIT_TOLERANCE = 1e-3
 NORM_SLACK = 1e-12
 #: Fewest samples a demonstration may have (a DMP needs a few, a window needs w).
 MIN_SAMPLES = 10
+#: A step between samples this many times a recording's median period is a hole in it (which
+#: interpolation, the fit's or a bag reader's resampling, bridges in a straight line).
+HOLE_FACTOR = 10.0
 
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
 

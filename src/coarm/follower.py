@@ -714,7 +714,7 @@ class Follower:
             # start), no place on any path it followed. Projected from there, a follower could be put far
             # ahead of the leader (where that path happens to pass the first demonstration's start) and
             # halt there, skipping the motion in between: it starts where the leader is, and converges
-            progress = min(max(rec.time / self.model.dmps.duration[j], 0.0), 1.0)
+            progress = min(max(rec.time / self._durations[j], 0.0), 1.0)
         if self.settings.switching == "converge" and self.settings.synthesis == "dmp":
             self._converge_onto(j, progress)
         else:

@@ -189,7 +189,7 @@ def _align_dp(offsets, n_arms, wq, cost, lo, hi, best, n_obs, max_step, penalty,
         start = offsets[j]
         lo_j = new_lo[j]
         hi_j = new_hi[j]
-        history = out_cost[j] * n_obs  # the best cumulative cost so far (for an open begin)
+        history = out_cost[j] * n_obs if open_begin and n_obs > 0 else 0.0  # the best cost so far (open begin)
         if n_obs > 0 and not open_begin:
             # cells outside the previous band are unreachable: inf, so the inner loop needs no range tests
             for i in range(max(lo_j - max_step, 0), min(lo[j], hi_j)):

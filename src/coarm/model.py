@@ -20,7 +20,7 @@ import numpy as np
 
 from . import __version__
 from .database import DatabaseSettings, HierarchicalDatabase, database_from_demonstrations
-from .demonstrations import DemonstrationSet, Task
+from .demonstrations import HOLE_FACTOR, DemonstrationSet, Task
 from .dmp import DMPSettings, FollowerDMPs, basis_count, basis_width, fit_follower_dmps
 from .errors import InputError, ModelFileError, SettingsError
 from .follower import Follower, FollowerSettings
@@ -462,8 +462,6 @@ def one_blas_thread():
 
 #: A demonstrated arm whose positions span more than this (m) was probably recorded in millimetres.
 WORKSPACE_SPAN = 5.0
-#: A step between samples this many times a demonstration's median period is a hole in the recording.
-HOLE_FACTOR = 10.0
 
 
 def fit_warnings(demos, settings=None):
@@ -520,7 +518,7 @@ def fit_warnings(demos, settings=None):
         for k, sentence in enumerate(d.notes):  # what the reader saw that the samples no longer show
             note(("reader", sentence.split(" ", 1)[0], k), f"{at(d, 0)}demo {d.label!r}: {sentence}")
     # the operator's pace is measured where the demonstrated leader moves at least tempo_speed: a task whose
-    # leader never does can be fitted, but no follower of it moves (a leader copied from the wrong arm?)
+    # leader never does can be fitted, but no follower of it keeps pace (a leader copied from the wrong arm?)
     rs, ds = settings.recognition, settings.database
     fastest = 0.0
     for d in demos:

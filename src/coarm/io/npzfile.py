@@ -13,6 +13,7 @@ as it holds, so a crafted header cannot make the loader allocate terabytes.
 
 from __future__ import annotations
 
+import contextlib
 import lzma
 import math
 import os
@@ -151,19 +152,15 @@ def read_npz(path, check=None):
     return out
 
 
-class _damage_as_model_error:
+@contextlib.contextmanager
+def _damage_as_model_error(path, key):
     """Turn a damaged member's low-level error into one :class:`ModelFileError` line."""
-
-    def __init__(self, path, key):
-        self.path, self.key = path, key
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, kind, error, tb):
-        if kind is not None and issubclass(kind, _DAMAGE) and not issubclass(kind, ModelFileError):
-            raise ModelFileError(f"{self.path}: member {self.key!r} is damaged ({_kind(error)}: {error})") from None
-        return False
+    try:
+        yield
+    except ModelFileError:
+        raise
+    except _DAMAGE as e:
+        raise ModelFileError(f"{path}: member {key!r} is damaged ({_kind(e)}: {e})") from None
 
 
 def _kind(error):

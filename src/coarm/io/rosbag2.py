@@ -50,6 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..demonstrations import (
+    HOLE_FACTOR,
     MIN_SAMPLES,
     NORM_SLACK,
     UNIT_TOLERANCE,
@@ -528,13 +529,10 @@ def _discover(path, reader, arms):
     if not types:
         raise InputError("bag has no topics (it is empty)", file=path)
 
-    def parts(topic):
-        return [p.lower() for p in topic.strip("/").split("/")]
-
     pose_topics = [t for t, m in types.items() if m & set(POSE_TYPES)]
     found_arms = {}
     for arm in arms:
-        cands = sorted(t for t in pose_topics if arm.lower() in parts(t))
+        cands = sorted(t for t in pose_topics if arm.lower() in _topic_parts(t))
         if len(cands) != 1:
             if cands:
                 why = f"several pose topics could be arm {arm!r} ({', '.join(cands)})"
@@ -545,12 +543,17 @@ def _discover(path, reader, arms):
     return TopicMap(found_arms, _scalars_by_name(types, arms))
 
 
+def _topic_parts(topic):
+    """A topic's name parts, lower case: ``/PSM1/Pose`` is ``["psm1", "pose"]``."""
+    return [p.lower() for p in topic.strip("/").split("/")]
+
+
 def _scalars_by_name(types, arms):
     """``{(arm, channel): (topic, None)}``: the scalar topics ``/.../ARM/.../CHANNEL`` of a bag's topics."""
     found = {}
     for arm in arms:
         for t in sorted(t for t, m in types.items() if m & set(SCALAR_TYPES)):
-            if arm.lower() in [p.lower() for p in t.strip("/").split("/")][:-1]:
+            if arm.lower() in _topic_parts(t)[:-1]:
                 channel = t.strip("/").split("/")[-1]
                 if re.match(r"^[A-Za-z_][A-Za-z0-9_\-]*$", channel) and (arm, channel) not in found:
                     found[(arm, channel)] = (t, None)
@@ -654,10 +657,8 @@ def _read_synchronized(path, arms, tm, stamps, unit_tolerance=UNIT_TOLERANCE, mi
     return t_ns, poses, scalars, notes
 
 
-#: A step between a topic's messages longer than this many of its median periods, and than
-#: :data:`BRIDGED_GAP`, is a hole the resampling bridges in a straight line (as coarm.model.HOLE_FACTOR).
-TOPIC_HOLE_FACTOR = 10.0
-#: Seconds: the default ``max_gap`` a leader stream may leave between ticks.
+#: Seconds (the default ``max_gap`` a leader stream may leave between ticks): a step between a topic's
+#: messages longer than this and than ``HOLE_FACTOR`` of its median periods is a hole the resampling bridges.
 BRIDGED_GAP = 0.25
 
 
@@ -682,7 +683,7 @@ def _resampling_notes(streams, tm, arms, base_t, t_ns):
         steps = np.diff(inside)
         i = int(np.argmax(steps))
         period = float(np.median(np.diff(st)))
-        if steps[i] > max(TOPIC_HOLE_FACTOR * period, BRIDGED_GAP * _NS):
+        if steps[i] > max(HOLE_FACTOR * period, BRIDGED_GAP * _NS):
             topic = key if isinstance(key, str) else key[0]
             notes.append(
                 f"{names.get(key, topic)} ({topic}) has no message for {steps[i] / _NS:.3g} s from "
@@ -690,7 +691,7 @@ def _resampling_notes(streams, tm, arms, base_t, t_ns):
                 f"{first}, the gap is bridged in a straight line"
             )
     kept, whole = float(t_ns[-1] - t_ns[0]) / _NS, float(base_t[-1] - base_t[0]) / _NS
-    if whole - kept > max(TOPIC_HOLE_FACTOR * float(np.median(np.diff(base_t))) / _NS, BRIDGED_GAP):
+    if whole - kept > max(HOLE_FACTOR * float(np.median(np.diff(base_t))) / _NS, BRIDGED_GAP):
         notes.append(
             f"the topics cover {kept:.3g} s together of the {whole:.3g} s {first} spans: the demonstration is "
             "cut to that (a topic that starts late or stops early)"
