@@ -275,6 +275,26 @@ def test_teleport_while_the_leader_rests_keeps_the_demonstration(follower, peg):
     assert run.phase[-1] - run.phase[back][0] >= 0.9 * (t[-1] - 17.1) / demos.durations[2]
 
 
+def test_a_leader_held_millimetres_off_does_not_skip_the_follower_ahead_with_a_reentry_lead(peg):
+    # ring-1 replayed 2 mm off in x (a calibration offset): arriving at the shared handover, the
+    # leader matches the start of another ring's return path, 4.7 s later in that ring, a little
+    # better than ring-1's own handover dwell, and that evidence gathers at ~150 units a second; a
+    # re-entry there (or a lost track's widened continuation) ran the follower through the handover
+    # 2.2 s (0.099 of the task) ahead of the leader, 70 mm off; with re-entries bounded it does not
+    demos, model = peg
+    e = simulate_operator(demos, 0, OperatorProfile(), rate=500.0)
+    states = e.states.copy()
+    states[:, 0] -= 0.002
+    ahead = {}
+    for lead in (0.0, 0.5):
+        run = model.follower(reentry_lead=lead).run(e.t, states)
+        check_output(run, e.t)
+        moving = speed(run, e.t) > 0.005
+        ahead[lead] = np.max((run.phase - e.phase)[moving])
+    assert ahead[0.5] <= 0.03
+    assert ahead[0.0] > 0.05  # the default (no bound) still skips: the case the setting is for
+
+
 def test_dropped_ticks(follower, steady, clean):
     e, t, states = steady
     keep = np.ones(len(t), bool)

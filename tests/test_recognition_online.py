@@ -304,7 +304,8 @@ def _track_inputs(rng, db, runs, settings):
     v_track -= v_track.max()
     rate = float(rng.uniform(0.0, 2.0))
     dt = float(rng.choice([PERIOD, rng.uniform(0.0, 0.25)]))
-    tracks = (t_track, t_blind, t_late, prev_run, v_track, rate, dt)
+    limit = np.where(rng.random(n_demos) < 0.3, np.inf, rng.uniform(-0.1, 1.1, n_demos) * durations)
+    tracks = (t_track, t_blind, t_late, prev_run, v_track, rate, dt, limit)
     s = settings
     params = (
         PERIOD, s.forward_spread, s.backward_spread, s.tempo_uncertainty, -s.switch_cost, s.match_tolerance,

@@ -121,6 +121,12 @@ class RecognitionSettings(SettingsBase):
     match_tolerance: float = setting(
         0.001, "sample distances this close to a demonstration's best match count as equal", unit="m", low=0.0
     )
+    reentry_lead: float = setting(
+        0.0,
+        "a switch or jump lands at most this far ahead of where the recognized demonstration puts the operator "
+        "(plus what the fastest operator rate covers while the leader was unknown or missing); 0: anywhere",
+        unit="demo s", low=0.0,
+    )  # fmt: skip
     tempo_speed: float = setting(
         0.02, "the operator's rate is measured where the demonstrated leader moves at least this fast",
         unit="m/s", low=0.0, low_open=True,
@@ -1127,8 +1133,8 @@ def _along_path(r, dist, run_next, run_prev, run_state, run_lo, run_hi, y, n_arm
 
 def _track_reference(
     kept, kept_scores, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed, run_next, run_prev,
-    y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, period, sigma_f, sigma_b,
-    growth, jump, tolerance, horizon, min_speed, current,
+    y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, reentry_limit, period, sigma_f,
+    sigma_b, growth, jump, tolerance, horizon, min_speed, current,
     out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
 ):  # fmt: skip
     """One update of the per-demonstration tracks (NumPy reference of :func:`_track_kernel`)."""
@@ -1183,12 +1189,20 @@ def _track_reference(
     behind = np.maximum(pred - at, 0.0)
     grown2 = (growth * t_blind[demo]) ** 2
     cont = v_track[demo] - 0.5 * ahead**2 / (sigma_f**2 + grown2) - 0.5 * behind**2 / (sigma_b**2 + grown2)
+    # no track lands beyond reentry_limit (per demo) by a re-entry, nor by a continuation of a track other
+    # than the recognized one (a lost track's widened spread makes its continuation a re-entry in all but
+    # name): evidence alone, however much of it gathers while the leader holds still a few millimetres
+    # off, must not skip the operator ahead
+    allowed = lo <= reentry_limit[demo]
+    cont = np.where(allowed | (demo == current), cont, -np.inf)
+    reenter = np.where(allowed, reenter, -np.inf)
     base = np.maximum(cont, reenter)
     # within `tolerance` of the demo's best match distances count little: in a dwell, or below the
     # noise, the motion model places the phase, not the noise
     penalty = np.maximum(e - tolerance, 0.0) + _IN_TOLERANCE_WEIGHT * np.minimum(e, tolerance)
     select = base + node_score - kd * penalty
     order = np.lexsort((idx, -select, demo))  # per demo: best first, ties to the earlier run
+    order = order[select[order] > -np.inf]  # candidates no move may reach are none
     first = np.ones(len(order), bool)
     first[1:] = demo[order[1:]] != demo[order[:-1]]
     out_run[:] = -1
@@ -1202,7 +1216,7 @@ def _track_reference(
         r = idx[k]
         out_run[d] = r
         out_v[d] = base[k] + node_score[k]
-        out_jumped[d] = reenter > cont[k]
+        out_jumped[d] = reenter[k] > cont[k]
         out_t[d] = lo[k] if out_jumped[d] else at[k]
         dwell = run_hi[r] - run_lo[r] > 2.0 * period
         out_late[d] = run_hi[r] if dwell else out_t[d]
@@ -1238,8 +1252,8 @@ _PATH_TIME = jit(_path_time)
 
 def _track_kernel(
     kept, kept_scores, n_kept, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed, run_next,
-    run_prev, y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, period, sigma_f, sigma_b,
-    growth, jump, tolerance, horizon, min_speed, current,
+    run_prev, y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, reentry_limit, period,
+    sigma_f, sigma_b, growth, jump, tolerance, horizon, min_speed, current,
     out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
     w_all, w_moving, select, run_dist,
 ):  # fmt: skip
@@ -1252,7 +1266,8 @@ def _track_kernel(
     cost for the run's time off the time predicted at the operator's rate
     (``sigma_f`` ahead, ``sigma_b`` behind, each widened by ``growth`` per second
     the track has spent where the pose cannot time it, ``t_blind``), or
-    re-enters from the best track at the cost ``jump``. The track moves to the run's time nearest the prediction.
+    re-enters from the best track at the cost ``jump``, at a run starting no later than
+    ``reentry_limit[d]`` (seconds into ``d``). The track moves to the run's time nearest the prediction.
 
     Independently of that prior, ``out_time`` and ``out_var`` are what the
     leader's pose alone says about the time, for the tempo filter: the time of
@@ -1325,15 +1340,19 @@ def _track_kernel(
                 - 0.5 * ahead * ahead / (sigma_f * sigma_f + grown2)
                 - 0.5 * behind * behind / (sigma_b * sigma_b + grown2)
             )
-            base = cont if cont >= reenter else reenter
+            allowed = run_lo[r] <= reentry_limit[d]
+            if not allowed and d != current:
+                cont = -np.inf
+            entry = reenter if allowed else -np.inf
+            base = cont if cont >= entry else entry
             penalty = (e - tolerance if e > tolerance else 0.0) + _IN_TOLERANCE_WEIGHT * min(e, tolerance)
             sel = base + score - kd * penalty
             if sel > select[d]:
                 select[d] = sel
                 out_run[d] = r
                 out_v[d] = base + score
-                out_jumped[d] = reenter > cont
-                out_t[d] = run_lo[r] if reenter > cont else at
+                out_jumped[d] = entry > cont
+                out_t[d] = run_lo[r] if entry > cont else at
                 out_late[d] = run_hi[r] if run_hi[r] - run_lo[r] > 2.0 * period else out_t[d]
     top = -np.inf
     for d in range(n_demos):
@@ -1584,7 +1603,18 @@ class Recognizer:
     forward by the operator's estimated rate, with a Gaussian cost for
     deviating from that prediction (``forward_spread`` ahead, the tighter
     ``backward_spread`` behind: the phase moves forward), or re-enters anywhere
-    from the best track at the cost ``switch_cost``. The recognized demonstration
+    from the best track at the cost ``switch_cost``. With ``reentry_lead`` set,
+    re-entries (and the continuations of tracks other than the recognized one,
+    which a lost track's widened spread makes re-entries in all but name) land
+    no further ahead than that past the recognized demonstration's phase or the
+    track's own prediction (with what ``max_rate`` covers while the leader went
+    unobserved; anywhere at the first answer): a constant offset of a few
+    millimetres can gather the evidence for a re-entry within a fraction of a
+    second (100-200 units per second while the leader holds still 2 mm off a
+    shared handover pose), and only a bound on where it lands, not a price,
+    keeps it from skipping the operator ahead. It is off by default because
+    demonstrations of one task by different people differ in timing by more
+    than any such lead (README, *Follower*). The recognized demonstration
     is the best track: it changes only when another one has gathered
     ``switch_cost`` more evidence, consecutive windows being linked through the
     tracks. Inside a node, sample distances within ``match_tolerance`` of the
@@ -1621,6 +1651,9 @@ class Recognizer:
         self._late_new = np.zeros(n)
         self._v_new = np.zeros(n)
         self._near = np.zeros(n)
+        self._limit = np.zeros(n)
+        self._own = np.zeros(n)
+        self._lost = np.zeros(n, np.bool_)
         self._run = np.full(n, -1, np.int64)
         self._run_new = np.full(n, -1, np.int64)
         self._jumped = np.zeros(n, np.bool_)
@@ -1712,6 +1745,32 @@ class Recognizer:
             self._last_grid = obs.grid_elapsed
         return r
 
+    def _reentry_limit(self, dt, elapsed):
+        """Fill ``self._limit``: per demonstration, the latest time a track may land at (seconds into it).
+
+        The later of the recognized demonstration's predicted phase, in each demonstration's own
+        time, and the track's own prediction (or the end of the dwell it is in) where it is not
+        lost; plus ``reentry_lead``, plus what ``max_rate`` covers in the time the leader went
+        unobserved (unknown or missing beyond one update). Before the first answer there is no
+        track to be ahead of, and with ``reentry_lead`` 0 there is no bound: anywhere.
+        """
+        s = self.settings
+        if self.result.updates == 0 or s.reentry_lead == 0.0:
+            self._limit.fill(math.inf)
+            return
+        j = self._demo
+        step = self._rate * dt
+        lead = s.reentry_lead + max(elapsed - dt, 0.0) * s.max_rate
+        np.multiply(self.durations, (self._t[j] + step) / self.durations[j], out=self._limit)
+        # a track still alive (above the floor lost tracks wait at) keeps its own pace: demonstrations of
+        # one task differ in timing by more than the lead, and a track held to another's phase would lose
+        # the evidence that lets it take over
+        np.maximum(self._t, self._late, out=self._own)  # up to the end of the dwell it is in, as it may move
+        self._own += step
+        np.copyto(self._own, -math.inf, where=np.less_equal(self._v, -2.0 * s.switch_cost, out=self._lost))
+        np.maximum(self._limit, self._own, out=self._limit)
+        self._limit += lead
+
     def _update(self, window, dt, elapsed):
         s = self.settings
         res = self.search._search(window)  # the window is ours: finite, of the right shape
@@ -1720,7 +1779,8 @@ class Recognizer:
             self._t_new, self._blind_new, self._late_new, self._v_new, self._near, self._run_new, self._jumped,
             self._time, self._var, self._summary,
         )  # fmt: skip
-        tracks = (self._t, self._blind, self._late, self._run, self._v, self._rate, dt)
+        self._reentry_limit(dt, elapsed)
+        tracks = (self._t, self._blind, self._late, self._run, self._v, self._rate, dt, self._limit)
         if self.backend == "numba":
             _TRACK_KERNEL(
                 res.kept, res.kept_scores, len(res.kept), *self._args, y, *self._geometry, *tracks, *self._params,
