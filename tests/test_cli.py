@@ -217,6 +217,24 @@ def test_settings_options_are_applied(files, tmp_path, capsys):
     assert load(model).settings.follower.max_linear_velocity == 0.25
 
 
+def test_the_scalar_rate_limit_is_an_option_of_follow(files, tmp_path, capsys):
+    from coarm.follower import scalar_channel_limits
+
+    # (an option of coarm fit too, stored in the model, as every follower setting: test_model)
+    _, model, leader = files
+    _, _, fastest = scalar_channel_limits(load(model).dmps)
+    rates = {}
+    for name, extra in (("default", ()), ("slow", ("--max-scalar-rate-factor", "0.1"))):
+        out = tmp_path / f"{name}.csv"
+        assert main(capsys, "follow", model, leader, "-o", out, *extra)[0] == 0
+        header, rows = read_table(out)
+        t = np.array([float(r[header.index("t")]) for r in rows])
+        g = np.array([float(r[header.index("follower.grasper")]) for r in rows])
+        rates[name] = (np.abs(np.diff(g)) / np.diff(t)).max()
+    assert rates["slow"] <= 0.1 * fastest[0] * (1 + 1e-6) + 1e-6 < rates["default"]
+    assert load(model).settings.follower.max_scalar_rate_factor == 2.0
+
+
 def test_bad_setting_values_are_one_line(files, tmp_path, capsys):
     demos, model, leader = files
     out = tmp_path / "m.npz"

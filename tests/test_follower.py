@@ -1323,3 +1323,110 @@ def test_a_tie_holds_on_the_demonstration_it_was_on_and_does_not_move():
     start = d.arms["follower"].pose[0, :3]
     assert np.max(np.linalg.norm(run.poses[held, 0, :3] - start, axis=1)) < 1e-9
     assert np.linalg.norm(run.poses[-1, 0, :3] - d.arms["follower"].pose[-1, :3]) < 1e-3
+
+
+# --------------------------------------------------------------------------------------
+# the last-line guard: scalar channels
+
+
+def leader_along(demo, timeline, rate=500.0):
+    """Ticks and leader states of ``demo``'s leader path replayed along a timeline of demonstration times.
+
+    ``timeline``: ``(seconds, from, to)`` segments; positions are interpolated between the demonstrated
+    samples and quaternions normalized, so the leader is on the demonstrated path at every tick.
+    """
+    taus = [np.linspace(a, b, max(int(round(span * rate)), 1), endpoint=False) for span, a, b in timeline]
+    tau = np.concatenate(taus)
+    t = np.arange(len(tau)) / rate
+    pose = demo.arms["leader"].pose.copy()
+    signs = np.sign(np.sum(pose[1:, 3:] * pose[:-1, 3:], axis=1))
+    pose[1:, 3:] *= np.cumprod(np.where(signs < 0.0, -1.0, 1.0))[:, None]  # one hemisphere to interpolate in
+    states = np.stack([np.interp(tau, demo.t, pose[:, c]) for c in range(7)], axis=1)
+    states[:, 3:] /= np.linalg.norm(states[:, 3:], axis=1, keepdims=True)
+    return t, states
+
+
+def demonstrated_scalars(peg):
+    """The grasper's demonstrated (low, high, fastest rate) over the peg transfer's demonstrations, as arrays."""
+    grasper = [(d.t, d.arms["follower"].scalars["grasper"]) for d in peg[0]]
+    fastest = max((np.abs(np.diff(g)) / np.diff(t)).max() for t, g in grasper)
+    return np.array([min(g.min() for _, g in grasper)]), np.array([max(g.max() for _, g in grasper)]), [fastest]
+
+
+def test_scalar_channel_limits_are_the_demonstrated_range_and_fastest_rate(peg):
+    from coarm.follower import scalar_channel_limits
+
+    low, high, fastest = scalar_channel_limits(peg[1].dmps)
+    want = demonstrated_scalars(peg)
+    assert low[0] == want[0][0] and high[0] == want[1][0] and fastest[0] == pytest.approx(want[2][0], rel=1e-9)
+    assert 0.0 <= low[0] < high[0] and fastest[0] > 0.0
+
+
+def test_scalar_commands_stay_within_the_demonstrated_range_on_a_replay(peg, clean):
+    # the grasper DMP rests about 0.0006 rad below the demonstrated 0 and overshoots 0.9 by 0.003: the
+    # command stays within what was demonstrated
+    low, high, _ = demonstrated_scalars(peg)
+    assert clean.scalars.min() >= low[0] and clean.scalars.max() <= high[0]
+    assert np.any(clean.scalars == low[0]) and np.any(clean.scalars == high[0])
+
+
+@pytest.mark.parametrize("changes", [{}, {"switching": "crossfade"},
+                                     {"switching": "crossfade", "max_angular_velocity": 0.3}])  # fmt: skip
+def test_scalars_keep_their_range_and_rate_when_the_leader_repeats_a_segment(peg, changes):
+    """Black-box round 7: ring-1 to 15.5 s, back to 13 s, again to 15.5 s and on.
+
+    After the jump back the follower catches up through the grasp at the velocity limit; the grasper's
+    DMP had overshot to 1.04 rad (1.38 with the cross-fade, -1.44 with it and 0.3 rad/s), demonstrated in
+    [0, 0.9], moving at 17 rad/s where the fastest demonstrated is 3.3 rad/s.
+    """
+    demos, model = peg
+    d = demos[0]
+    t, states = leader_along(d, [(15.5, 0.0, 15.5), (2.5, 13.0, 15.5), (d.duration - 15.5, 15.5, d.duration)])
+    follower = model.follower(**changes)
+    run = follower.run(t, states)
+    low, high, fastest = demonstrated_scalars(peg)
+    g = run.scalars[:, 0]
+    assert g.min() >= low[0] and g.max() <= high[0]
+    rate = np.abs(np.diff(g)) / np.diff(t)
+    assert rate.max() <= follower.settings.max_scalar_rate_factor * fastest[0] * (1 + 1e-6) + 1e-9
+    assert np.isfinite(run.poses).all()
+    assert steps(run)[0].max() <= follower.settings.max_linear_velocity * 0.002 * (1 + 1e-6) + 1e-12
+
+
+def test_the_scalar_guard_holds_range_and_rate_through_a_fault(peg, steady):
+    """A fault in a scalar's DMP state (a jump of 5 units, then NaN) reaches the command as neither a jump nor NaN."""
+    _, model = peg
+    _, t, states = steady
+    follower = model.follower()
+    low, high, fastest = demonstrated_scalars(peg)
+    half = len(t) // 2
+    out = np.empty(len(t))
+    scalar = 3 * follower.n_followers  # the grasper's place in the DMP state
+    for i in range(len(t)):
+        if i == half:
+            follower.dmp._state[scalar] -= 5.0  # far below the demonstrated range
+        if i == half + 200:
+            follower.dmp._state[scalar] += 10.0  # far above it
+        if i == half + 500:
+            follower.dmp._state[scalar] = np.nan
+        follower.step_into(t[i], states[i])
+        out[i] = follower.scalars[0]
+    assert np.isfinite(out).all() and out.min() >= low[0] and out.max() <= high[0]
+    limit = follower.settings.max_scalar_rate_factor * fastest[0]
+    assert np.abs(np.diff(out)).max() <= limit * 0.002 * (1 + 1e-6) + 1e-12
+    assert out[half + 100] == low[0] and follower.guarded_ticks > 0
+
+
+def test_the_scalar_rate_limit_is_a_setting_and_zero_turns_it_off(peg, steady):
+    _, model = peg
+    _, t, states = steady
+    low, high, fastest = demonstrated_scalars(peg)
+    slow = model.follower(max_scalar_rate_factor=0.25).run(t, states)
+    free = model.follower(max_scalar_rate_factor=0.0).run(t, states)
+    dt = np.diff(t)
+    assert (np.abs(np.diff(slow.scalars[:, 0])) / dt).max() <= 0.25 * fastest[0] * (1 + 1e-6) + 1e-9
+    assert (np.abs(np.diff(free.scalars[:, 0])) / dt).max() > 0.25 * fastest[0]
+    # the time scaling slows the whole follower for its grasper (the pose stays on its path), and
+    # without the rate limit the range still holds
+    assert slow.phase[-1] < free.phase[-1]
+    assert free.scalars.min() >= low[0] and free.scalars.max() <= high[0]

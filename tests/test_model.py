@@ -115,6 +115,18 @@ def test_settings_are_stored(small, tmp_path):
     assert "spread_threshold=0.002" in back.describe() and "feedforward=False" in back.describe()
 
 
+def test_the_scalar_rate_limit_is_stored_and_an_older_file_without_it_has_the_default(small, tmp_path, arrays):
+    model = fit(synthetic_set((40, 44, 42)), Settings().replace(max_scalar_rate_factor=1.25))
+    model.save(tmp_path / "m.npz")
+    assert load(tmp_path / "m.npz").settings.follower.max_scalar_rate_factor == 1.25
+    # a file written before the setting existed: its follower settings lack it
+    values = json.loads(str(arrays["model.settings"]))
+    del values["follower"]["max_scalar_rate_factor"]
+    old = _write(tmp_path / "old.npz", _changed(arrays, model__settings=np.array(json.dumps(values))))
+    back = load(old)
+    assert back.settings.follower.max_scalar_rate_factor == 2.0 and back.settings == small.settings
+
+
 # --------------------------------------------------------------------------------------
 # refused files: one clear line each
 

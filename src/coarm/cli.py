@@ -294,7 +294,8 @@ def _follow_run(args):
         fs = settings.follower
         notes.append(
             f"{run.guarded_ticks} commands limited to --max-linear-velocity {fs.max_linear_velocity:g} m/s, "
-            f"--max-angular-velocity {fs.max_angular_velocity:g} rad/s (the demonstrated follower moves faster?)"
+            f"--max-angular-velocity {fs.max_angular_velocity:g} rad/s or --max-scalar-rate-factor "
+            f"{fs.max_scalar_rate_factor:g} (the demonstrated follower moves faster?)"
         )
     if missing:
         notes.append(f"{missing} missing leader samples")

@@ -1575,6 +1575,31 @@ class DMPIntegrator:
             ang = max(ang, e[i] * e[i] + e[i + 1] * e[i + 1] + e[i + 2] * e[i + 2])
         return math.sqrt(lin) / tau, math.sqrt(ang) / tau
 
+    def scalar_path_load(self, inverse_limits):
+        """The scalar channels' rates if replayed at rate 1 (``nu = 1``), against their limits.
+
+        ``max_k |z_k| / tau_j * inverse_limits[k]`` over the scalar channels' scaled
+        velocities ``z_k``: the commanded scalar rates are the rate times ``|z_k| / tau_j``,
+        so a rate up to ``1 / load`` keeps every channel within its limit (as
+        :meth:`path_speed` does for the poses).
+
+        Parameters
+        ----------
+        inverse_limits : sequence of float, length S
+            ``1 / limit`` per scalar channel, seconds per channel unit (0: the channel has no limit).
+
+        Returns
+        -------
+        float
+            Seconds per demonstration second; 0 without scalar channels or limits.
+        """
+        st, d, a = self._state, self._d, self._a
+        # on Python floats, as path_speed: a handful of numbers each tick
+        load = 0.0
+        for rate, inverse in zip(st[d + 3 * a : 2 * d].tolist(), inverse_limits):
+            load = max(load, abs(rate) * inverse)
+        return load / self._durations[self._demo]
+
     def get_state(self):
         """A copy of the full internal state (for tests and diagnostics): ``(demo, state vector)``."""
         return self._demo, self._state.copy()

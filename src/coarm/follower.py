@@ -28,8 +28,11 @@ Beyond the paper (each a setting, each measured by ``coarm evaluate``):
   scaling may not add more than ``max_linear_acceleration``; together with the
   DMPs' cross-fade on a switch this keeps acceleration bounded.
 * **Limits.** The rate is capped so the commanded follower speed stays within
-  ``max_linear_velocity`` and ``max_angular_velocity``: the follower slows along
-  its path rather than leaving it.
+  ``max_linear_velocity`` and ``max_angular_velocity``, and every scalar
+  channel's rate within ``max_scalar_rate_factor`` times its fastest
+  demonstrated rate: the follower slows along its path rather than leaving it.
+  A last-line guard holds the command to the same limits (and each scalar
+  channel to its demonstrated range) whatever the DMP state does.
 * **Holding.** A leader far from every demonstration (``unknown_distance``), a
   missing leader stream (``missing_timeout``) or ambiguous evidence (two
   demonstrations scoring within ``ambiguity_margin`` whose follower targets
@@ -97,6 +100,13 @@ class FollowerSettings(SettingsBase):
     max_angular_velocity: float = setting(3.0, "follower angular speed limit (0: none)", unit="rad/s", low=0.0)
     max_linear_acceleration: float = setting(
         3.0, "acceleration the time scaling may add (0: no limit)", unit="m/s^2", low=0.0
+    )
+    max_scalar_rate_factor: float = setting(
+        2.0,
+        "scalar channels (a grasper) move at most this many times their fastest demonstrated rate (0: no rate "
+        "limit; they stay within their demonstrated range whatever this is)",
+        unit="x demonstrated",
+        low=0.0,
     )
     synthesis: str = setting("dmp", "follower motion: DMPs, or the demonstrated pose at delta (an ablation)",
                              choices=("dmp", "pose-at-phase"))  # fmt: skip
@@ -346,6 +356,18 @@ class Follower:
         self._state_shape = (model.database.sample_state.shape[1],)
         self._leaders = tuple(model.task.leaders)
         self._limits = (s.max_linear_velocity, s.max_angular_velocity)
+        # the scalar channels' guard, as Python floats for the per-tick loop: each channel's demonstrated
+        # range, and its rate limit (units/s; inf: none). Scalars have no common unit (a jaw angle, a
+        # force): their limits can only come from what was demonstrated
+        low, high, fastest = scalar_channel_limits(dm)
+        self._scalar_range = (low.tolist(), high.tolist())
+        factor = s.max_scalar_rate_factor
+        self._scalar_rate_limits = [factor * r if factor > 0.0 else math.inf for r in fastest.tolist()]
+        # 1 / limit for the time scaling's rate cap (0: the channel does not cap it). A channel
+        # demonstrated at rest is held at its one value by the range, and must not halt the follower
+        self._scalar_inverse = [1.0 / r if 0.0 < r < math.inf else 0.0 for r in self._scalar_rate_limits]
+        if not any(self._scalar_inverse):
+            self._scalar_inverse = None
         self._durations = dm.duration.tolist()  # tau_j, seconds: Python floats for the per-tick arithmetic
         self._follower_arc = follower_path_arc(dm)
         # per demonstration, its follower samples (times, positions (n, A, 3)): cheap target look-ups
@@ -382,7 +404,7 @@ class Follower:
         self._started = False
         self._held_phase = 0.0
         self._leader_phase = 0.0
-        self._last_step = [0.0, 0.0, 0.0]
+        self._last_step = [0.0, 0.0, 0.0, 0.0]
         self.backward_ticks = 0
         self.gap_ticks = 0
         self.guarded_ticks = 0
@@ -632,6 +654,7 @@ class Follower:
         if dt <= 0.0:
             return
         lin, ang = self.dmp.path_speed()
+        load = self.dmp.scalar_path_load(self._scalar_inverse) if self._scalar_inverse else 0.0
         rate = self._rate
         step = s.rate_slew * dt
         if s.max_linear_acceleration > 0.0 and lin > 0.0:
@@ -651,15 +674,16 @@ class Follower:
             rate -= step
         else:
             rate = target
-        rate = min(rate, self._rate_limit(lin, ang))
+        rate = min(rate, self._rate_limit(lin, ang, load))
         # the DMP step moves at the path speed of its end (semi-implicit Euler): allow for the growth of
         # the path speed over this step, extrapolated along the path from the last step
-        last = self._last_step  # [path speeds lin, ang at its start, demonstration seconds it travelled]
-        d_lin, d_ang = lin - last[0], ang - last[1]
-        if last[2] > 1e-9 and (d_lin > 0.0 or d_ang > 0.0):
+        last = self._last_step  # [path speeds lin, ang, scalar load at its start, demo seconds it travelled]
+        d_lin, d_ang, d_load = lin - last[0], ang - last[1], load - last[3]
+        if last[2] > 1e-9 and (d_lin > 0.0 or d_ang > 0.0 or d_load > 0.0):
             grow = rate * dt / last[2]
-            rate = min(rate, self._rate_limit(lin + max(d_lin, 0.0) * grow, ang + max(d_ang, 0.0) * grow))
-        last[0], last[1], last[2] = lin, ang, rate * dt
+            rate = min(rate, self._rate_limit(lin + max(d_lin, 0.0) * grow, ang + max(d_ang, 0.0) * grow,
+                                              load + max(d_load, 0.0) * grow))  # fmt: skip
+        last[0], last[1], last[2], last[3] = lin, ang, rate * dt, load
         self._rate = rate
         if s.synthesis == "dmp":
             self._nu = 1.0 / rate if rate > 1.0 / NU_HALTED else NU_HALTED
@@ -668,14 +692,30 @@ class Follower:
             self._nu = 1.0
             self._held_phase = self._leader_phase if self._status == FOLLOWING else self._held_phase
 
-    def _rate_limit(self, lin, ang):
-        """The highest rate at which commanded speeds ``rate * (lin, ang)`` stay within the limits."""
+    def _rate_limit(self, lin, ang, load=0.0):
+        """The highest rate at which the commanded speeds stay within the limits.
+
+        Parameters
+        ----------
+        lin, ang : float
+            Path speeds at rate 1, m/s and rad/s (:meth:`~coarm.dmp.DMPIntegrator.path_speed`).
+        load : float
+            The largest scalar channel's rate at rate 1 divided by its limit, seconds per demonstration
+            second (:meth:`~coarm.dmp.DMPIntegrator.scalar_path_load`; 0: no scalar limit).
+
+        Returns
+        -------
+        float
+            Demonstration seconds per second (``inf``: no limit).
+        """
         v_max, w_max = self._limits
         limit = math.inf
         if v_max > 0.0 and lin > 0.0:
             limit = v_max / lin
         if w_max > 0.0 and ang > 0.0:
             limit = min(limit, w_max / ang)
+        if load > 0.0:
+            limit = min(limit, 1.0 / load)
         return limit
 
     def _ambiguous(self, rec):
@@ -837,11 +877,12 @@ class Follower:
             else:
                 self._pose[:] = target
             self.dmp.read_velocity(self._velocity)
-            self._scalars[:] = self.dmp.scalars
+            scalars = self.dmp.scalars.tolist()
             if self._converging:
                 self._velocity[:, :3] += self._offset["velocity"]
                 self._velocity[:, 3:] += self._offset["spin"]
-                self._scalars += self._offset["scalars"]
+                scalars = [x + e for x, e in zip(scalars, self._offset["scalars"].tolist())]
+            self._command_scalars(dt, scalars)
             self._limit_velocity()
             return
         # the ablation: the demonstrated pose at the leader's phase, no dynamics in between
@@ -899,6 +940,42 @@ class Follower:
             out[a, :3] += f * (p[:3] - out[a, :3])
             g = min(1.0, w_max * dt / angle) if w_max > 0.0 and angle > 0.0 else 1.0
             out[a, 3:] = slerp(out[a, 3:], p[3:], g)
+
+    def _command_scalars(self, dt, values):
+        """Write the scalar channels' targets ``values`` (a list of S floats) to the command, within the limits.
+
+        Each channel stays within its demonstrated range (min and max over all
+        demonstrations) and, over a tick ``dt`` > 0, moves at most its rate limit
+        (``max_scalar_rate_factor`` times its fastest demonstrated rate) times
+        ``dt``; a non-finite target holds the last command. The range is
+        expected to act on sound models too (a DMP fit overshoots a demonstrated
+        extreme by a little: -0.0006 rad of a grasper demonstrated from 0); the
+        rate limit is the last line behind the time scaling's rate cap, and the
+        ticks where it acts are counted in :attr:`guarded_ticks`.
+        """
+        if not values:
+            return
+        low, high = self._scalar_range
+        limits = self._scalar_rate_limits
+        last = self._scalars.tolist()
+        limited = False
+        for k, x in enumerate(values):
+            old = last[k]
+            if x != x:  # NaN (an infinity is clamped by the range below)
+                values[k] = old
+                limited = True
+                continue
+            x = min(max(x, low[k]), high[k])
+            if dt > 0.0:
+                reach = limits[k] * dt
+                if x > old + reach * (1.0 + 1e-6) + 1e-12:
+                    x, limited = old + reach, True
+                elif x < old - reach * (1.0 + 1e-6) - 1e-12:
+                    x, limited = old - reach, True
+            values[k] = x
+        self._scalars[:] = values
+        if limited and dt > 0.0:
+            self.guarded_ticks += 1
 
     # -- read-out ---------------------------------------------------------------------------
     @property
@@ -1148,6 +1225,38 @@ def catch_up_limit(leader_phase, progress, duration, tempo, dt, deceleration):
     return tempo + min(behind / dt, math.sqrt(2.0 * deceleration * behind + half * half) - half)
 
 
+def scalar_channel_limits(dmps):
+    """Each scalar channel's demonstrated range and fastest demonstrated rate, over all demonstrations.
+
+    The rate is the largest ``|Δvalue / Δt|`` between consecutive samples of one
+    demonstration (none across the boundary between two). Measured on the
+    samples, not the fitted DMP: noise in a recording can only make it larger,
+    so the limit never slows a replay of what was demonstrated.
+
+    Parameters
+    ----------
+    dmps : FollowerDMPs
+
+    Returns
+    -------
+    low, high : ndarray, shape (n_scalars,)
+        Smallest and largest demonstrated value, in the channel's unit.
+    fastest : ndarray, shape (n_scalars,)
+        Channel units per second (0 for a channel demonstrated at one value).
+    """
+    values = dmps.sample_value[:, 3 * dmps.n_arms : dmps.n_linear]
+    if not values.shape[1]:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    step = np.abs(np.diff(values, axis=0))
+    dt = np.diff(dmps.sample_elapsed)
+    same = np.ones(len(dt), bool)
+    same[dmps.sample_offset[1:-1] - 1] = False  # the step from one demonstration's last sample to the next one's first
+    same &= dt > 0.0
+    rates = step[same] / dt[same, None]
+    fastest = rates.max(axis=0) if len(rates) else np.zeros(values.shape[1])
+    return values.min(axis=0), values.max(axis=0), fastest
+
+
 def follower_path_arc(dmps):
     """Length of each demonstration's follower path up to each of its samples.
 
@@ -1283,6 +1392,7 @@ __all__ = [
     "TRACKING",
     "follower_path_arc",
     "nearest_progress",
+    "scalar_channel_limits",
     "slerp",
     "speed_factor",
 ]

@@ -704,7 +704,8 @@ class BlendFollower(Follower):
                                        step / dt)  # fmt: skip
                 target = min(target, limit)
             rate = min(max(target, rate - step), rate + step)
-            rate = min(rate, self._rate_limit(lin, ang))
+            load = integ.scalar_path_load(self._scalar_inverse) if self._scalar_inverse else 0.0
+            rate = min(rate, self._rate_limit(lin, ang, load))
             self._rates[j] = rate
             integ.step(dt, 1.0 / rate if rate > 1.0 / NU_HALTED else math.inf)
         lead = int(np.argmax(self._w))
@@ -761,12 +762,12 @@ class BlendFollower(Follower):
             acc[3], acc[4], acc[5], acc[6] = acc[3] / norm, acc[4] / norm, acc[5] / norm, acc[6] / norm
         pose[:] = acc_p
         vel[:] = acc_v
-        sc[:] = acc_s
-        # the blend moves as its weights change too: the same last-line velocity guard as every follower
+        # the blend moves as its weights change too: the same last-line guard as every follower
         if dt > 0.0:
             self._guard(dt, pose)
         else:
             self._pose[:] = pose
+        self._command_scalars(dt, acc_s)
 
 
 __all__ = ["BlendFollower", "DemonstrationAligner", "demonstration_leader_paths"]
