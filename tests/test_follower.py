@@ -31,7 +31,7 @@ from coarm.follower import (
     FollowerCommand,
     speed_factor,
 )
-from coarm.geometry import quaternion_angle
+from coarm.geometry import quaternion_angle, quaternion_conjugate, quaternion_log, quaternion_product
 from coarm.io import read_leader_stream, write_leader_stream_csv
 from coarm.model import fit
 from coarm.scenarios import (
@@ -1326,7 +1326,7 @@ def test_a_tie_holds_on_the_demonstration_it_was_on_and_does_not_move():
 
 
 # --------------------------------------------------------------------------------------
-# the last-line guard: scalar channels
+# the last-line guard: scalar channels, the velocity it reports, the tick after a gap
 
 
 def leader_along(demo, timeline, rate=500.0):
@@ -1430,3 +1430,40 @@ def test_the_scalar_rate_limit_is_a_setting_and_zero_turns_it_off(peg, steady):
     # without the rate limit the range still holds
     assert slow.phase[-1] < free.phase[-1]
     assert free.scalars.min() >= low[0] and free.scalars.max() <= high[0]
+
+
+def test_the_guards_reported_velocity_is_the_motion_it_commands(peg, steady):
+    """Where the guard limits the pose, the velocity is the pose difference over the tick, not the DMP's."""
+    _, model = peg
+    _, t, states = steady
+    follower = model.follower()
+    half = len(t) // 2
+    poses, velocity = np.empty((len(t), 7)), np.empty((len(t), 6))
+    for i in range(len(t)):
+        if i == half:
+            follower.dmp._state[0] += 0.05  # a fault: the DMP's x jumps by 5 cm
+        follower.step_into(t[i], states[i])
+        poses[i], velocity[i] = follower.pose[0], follower.velocity[0]
+    dt = np.diff(t)[:, None]
+    moved = np.diff(poses[:, :3], axis=0) / dt
+    # world-frame angular velocity: new = exp(w dt / 2) old
+    turned = 2.0 * quaternion_log(quaternion_product(poses[1:, 3:], quaternion_conjugate(poses[:-1, 3:]))) / dt
+    guarded = slice(half - 1, half + 90)  # about 0.2 s at the 0.25 m/s limit
+    assert np.linalg.norm(moved[guarded], axis=1).min() == pytest.approx(0.25, rel=1e-6)
+    assert np.abs(velocity[1:][guarded, :3] - moved[guarded]).max() <= 1e-9
+    assert np.abs(velocity[1:][guarded, 3:] - turned[guarded]).max() <= 1e-9
+    assert np.linalg.norm(velocity[:, :3], axis=1).max() <= 0.25 * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("generalization", ["none", "blend"])
+def test_the_tick_after_a_gap_reports_rest(peg, steady, generalization):
+    """After a gap longer than max_gap the follower starts from rest: the first tick's velocity is zero."""
+    _, model = peg
+    _, t, states = steady
+    keep = ~((t > 10.0) & (t < 10.5))  # 0.5 s without ticks while the follower moves at ~38 mm/s
+    run = model.follower(generalization=generalization).run(t[keep], states[keep])
+    first = int(np.flatnonzero(t[keep] >= 10.5)[0])
+    assert run.gap_ticks == 1
+    assert np.linalg.norm(run.velocity[first - 1, 0, :3]) > 0.02  # it was moving
+    assert np.array_equal(run.poses[first], run.poses[first - 1])  # and does not move on the tick after
+    assert not run.velocity[first].any()

@@ -392,3 +392,50 @@ def test_blend_takes_up_a_second_trial_with_the_clock_running_on(pegs, peg_model
     err = np.linalg.norm(pose - ex.follower_poses["follower"][:, :3], axis=1)
     assert np.percentile(err, 95) < 0.02 and f.phase > 0.99
     assert np.max(np.linalg.norm(np.diff(pose, axis=0), axis=1)) < 0.6e-3  # no jump on the way
+
+
+def _leader_along(demo, timeline, rate=500.0):
+    """Ticks and leader states along ``demo``'s leader path at a timeline of ``(seconds, from, to)`` segments."""
+    tau = np.concatenate(
+        [np.linspace(a, b, max(int(round(span * rate)), 1), endpoint=False) for span, a, b in timeline]
+    )
+    pose = demo.arms["leader"].pose.copy()
+    signs = np.sign(np.sum(pose[1:, 3:] * pose[:-1, 3:], axis=1))
+    pose[1:, 3:] *= np.cumprod(np.where(signs < 0.0, -1.0, 1.0))[:, None]
+    states = np.stack([np.interp(tau, demo.t, pose[:, c]) for c in range(7)], axis=1)
+    states[:, 3:] /= np.linalg.norm(states[:, 3:], axis=1, keepdims=True)
+    return np.arange(len(tau)) / rate, states
+
+
+@pytest.mark.parametrize("limits", [(0.02, 3.0), (0.25, 0.3), (0.05, 0.5)])
+def test_blend_reports_velocities_within_tightened_limits(pegs, peg_model, limits):
+    # black-box round 7: with 0.02 m/s the blend reported up to 0.0253 m/s (its poses moved within 0.02),
+    # with 0.3 rad/s up to 0.360 rad/s; the default follower holds its report within the limits
+    v_max, w_max = limits
+    t, states = _leader_along(pegs[0], [(14.0, 0.0, 14.0)])
+    run = peg_model.follower(generalization="blend", max_linear_velocity=v_max, max_angular_velocity=w_max).run(
+        t, states
+    )
+    assert np.linalg.norm(run.velocity[:, :, :3], axis=2).max() <= v_max * (1 + 1e-9)
+    assert np.linalg.norm(run.velocity[:, :, 3:], axis=2).max() <= w_max * (1 + 1e-9)
+
+
+def test_blend_reports_the_guarded_motion_when_it_restarts_mid_task(pegs, peg_model):
+    """Black-box round 7: ring-1 forward, then backing up along it to the start.
+
+    Backing up into the first 5 s, the recognizer places the leader at the start of the task while the
+    alignment is more than 10 s on: the blend starts again there and the last-line guard moves the command
+    at the velocity limit, which was reported as zero velocity (36 ticks at 0.25 m/s).
+    """
+    d = pegs[0]
+    t, states = _leader_along(d, [(d.duration, 0.0, d.duration), (d.duration, d.duration, 0.0)])
+    follower = peg_model.follower(generalization="blend")
+    run = follower.run(t, states)
+    dt = np.diff(t)[:, None]
+    moved = np.diff(run.poses[:, 0, :3], axis=0) / dt
+    speed = np.linalg.norm(moved, axis=1)
+    assert run.guarded_ticks > 0 and speed.max() == pytest.approx(0.25, rel=1e-6)  # the guard did move it
+    at_limit = speed > 0.2499
+    assert at_limit.sum() > 10
+    assert np.abs(run.velocity[1:, 0, :3][at_limit] - moved[at_limit]).max() <= 1e-9
+    assert np.linalg.norm(run.velocity[1:, 0, :3] - moved, axis=1).max() < 0.03  # elsewhere the DMPs' velocity

@@ -581,6 +581,9 @@ class Follower:
         """Start again from rest (after a gap in the stream longer than ``max_gap``)."""
         self._rate = 0.0
         self._nu = NU_HALTED
+        # the command stood still through the gap: the velocity from before it is no longer the command's
+        # (a switch on this tick starts its convergence from the velocity it finds here)
+        self._velocity[:] = 0.0
 
     def _leader_array(self, leader_state, strict=False):
         """``leader_state`` as a float array of shape ``(7 L,)``, or a clear error saying what is wrong.
@@ -872,16 +875,18 @@ class Follower:
                 if dt > 0.0:
                     self._decay_offset(dt)
                 target = self._converged_target()
-            if dt > 0.0:
-                self._guard(dt, target)
-            else:
-                self._pose[:] = target
             self.dmp.read_velocity(self._velocity)
             scalars = self.dmp.scalars.tolist()
             if self._converging:
                 self._velocity[:, :3] += self._offset["velocity"]
                 self._velocity[:, 3:] += self._offset["spin"]
                 scalars = [x + e for x, e in zip(scalars, self._offset["scalars"].tolist())]
+            if dt > 0.0:
+                self._guard(dt, target)  # where it limits the pose, the velocity becomes the limited motion's
+            else:
+                # a reset, the first tick, or the first after a gap: the command does not move on this tick
+                self._pose[:] = target
+                self._velocity[:] = 0.0
             self._command_scalars(dt, scalars)
             self._limit_velocity()
             return
@@ -913,10 +918,15 @@ class Follower:
         """Copy ``new`` (n_followers, 7) to the command, never moving faster than the velocity limits allow.
 
         The rate cap keeps a sound model within the limits on its own; this is the
-        last line for anything else (a damaged model, a numerical fault): the
-        command moves toward the DMP pose by at most ``max_linear_velocity * dt``
-        and ``max_angular_velocity * dt`` per tick, and never to a non-finite
-        pose. Ticks where it acted are counted in :attr:`guarded_ticks`.
+        last line for anything else (a damaged model, a numerical fault, the blend's
+        restart at the task start): the command moves toward ``new`` by at most
+        ``max_linear_velocity * dt`` and ``max_angular_velocity * dt`` per tick, and
+        never to a non-finite pose. Where it acts, the arm's velocity row becomes
+        the motion it commanded (pose difference over ``dt``; zero where it held),
+        not the velocity of the pose it did not reach. It bounds speed, not
+        acceleration: toward a target that jumped, the command goes from rest to
+        the limit in one tick. Ticks where it acted are counted in
+        :attr:`guarded_ticks`.
         """
         v_max, w_max = self._limits
         out = self._pose
@@ -935,11 +945,13 @@ class Follower:
             p = new[a]
             self.guarded_ticks += 1
             if not (step == step and angle < math.inf):
+                self._velocity[a] = 0.0
                 continue  # a non-finite pose: hold the last command
             f = min(1.0, v_max * dt / step) if v_max > 0.0 and step > 0.0 else 1.0
             out[a, :3] += f * (p[:3] - out[a, :3])
             g = min(1.0, w_max * dt / angle) if w_max > 0.0 and angle > 0.0 else 1.0
             out[a, 3:] = slerp(out[a, 3:], p[3:], g)
+            self._velocity[a] = _pose_rate(q, out[a].tolist(), dt)
 
     def _command_scalars(self, dt, values):
         """Write the scalar channels' targets ``values`` (a list of S floats) to the command, within the limits.
@@ -1171,6 +1183,28 @@ class Follower:
         if len(states) != len(t):
             raise InputError(f"t has {len(t)} time stamps but states has {len(states)} rows: one row per tick")
         return t, states
+
+
+def _pose_rate(old, new, dt):
+    """The velocity that takes pose ``old`` to ``new`` (7 floats each) in ``dt`` seconds.
+
+    Returns
+    -------
+    list of 6 float
+        Linear (m/s) and angular velocity (rad/s, world frame: ``new = exp(w dt / 2) old``).
+    """
+    w1, x1, y1, z1 = new[3], new[4], new[5], new[6]
+    w2, x2, y2, z2 = old[3], -old[4], -old[5], -old[6]
+    # the rotation vector of new * conj(old), on its near side, in floats as Follower._converge_onto
+    w = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+    x = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+    y = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+    z = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    norm_u = math.sqrt(x * x + y * y + z * z)
+    scale = 2.0 * math.atan2(norm_u, min(w, 1.0)) / norm_u / dt if norm_u > _LOG_SMALL else 2.0 / dt
+    return [(new[0] - old[0]) / dt, (new[1] - old[1]) / dt, (new[2] - old[2]) / dt, x * scale, y * scale, z * scale]
 
 
 def _time_stamp(t):

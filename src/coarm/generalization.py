@@ -762,12 +762,19 @@ class BlendFollower(Follower):
             acc[3], acc[4], acc[5], acc[6] = acc[3] / norm, acc[4] / norm, acc[5] / norm, acc[6] / norm
         pose[:] = acc_p
         vel[:] = acc_v
-        # the blend moves as its weights change too: the same last-line guard as every follower
+        # the blend moves as its weights change too: the same last-line guard as every follower, which
+        # reports the motion it commands where it acts (the blended DMPs' velocity is not the command's there)
         if dt > 0.0:
             self._guard(dt, pose)
         else:
+            # a reset, the first tick, or the first after a gap: the command does not move on this tick
             self._pose[:] = pose
+            vel[:] = 0.0
         self._command_scalars(dt, acc_s)
+        # the blended DMPs' velocities, and so their mean, can be above the limits where the guard did not
+        # act (each rate is capped on its DMP's path speed at the start of the step): held within them, as
+        # the default follower holds its own
+        self._limit_velocity()
 
 
 __all__ = ["BlendFollower", "DemonstrationAligner", "demonstration_leader_paths"]
