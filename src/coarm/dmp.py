@@ -1564,41 +1564,48 @@ class DMPIntegrator:
         angular : float
             rad/s.
         """
-        st, d, a = self._state, self._d, self._a
-        tau = self._durations[self._demo]
-        # on Python floats: a handful of numbers, where NumPy's per-call overhead would dominate
-        z = st[d : d + 3 * a].tolist()
-        e = st[2 * d + 4 * a : 2 * d + 7 * a].tolist()
-        lin = ang = 0.0
-        for i in range(0, 3 * a, 3):
-            lin = max(lin, z[i] * z[i] + z[i + 1] * z[i + 1] + z[i + 2] * z[i + 2])
-            ang = max(ang, e[i] * e[i] + e[i + 1] * e[i + 1] + e[i + 2] * e[i + 2])
-        return math.sqrt(lin) / tau, math.sqrt(ang) / tau
+        return self.path_speeds()[:2]
 
-    def scalar_path_load(self, inverse_limits):
-        """The scalar channels' rates if replayed at rate 1 (``nu = 1``), against their limits.
+    def path_speeds(self, inverse_limits=()):
+        """:meth:`path_speed`, and the scalar channels' rates at rate 1 against their limits.
 
-        ``max_k |z_k| / tau_j * inverse_limits[k]`` over the scalar channels' scaled
-        velocities ``z_k``: the commanded scalar rates are the rate times ``|z_k| / tau_j``,
-        so a rate up to ``1 / load`` keeps every channel within its limit (as
-        :meth:`path_speed` does for the poses).
+        The scalar part is ``max_k |z_k| / tau_j * inverse_limits[k]`` over the
+        scalar channels' scaled velocities ``z_k``: the commanded scalar rates are
+        the rate times ``|z_k| / tau_j``, so a rate up to ``1 / load`` keeps every
+        channel within its limit, as ``v_max / linear`` keeps the speed.
 
         Parameters
         ----------
-        inverse_limits : sequence of float, length S
-            ``1 / limit`` per scalar channel, seconds per channel unit (0: the channel has no limit).
+        inverse_limits : sequence of float, length S, optional
+            ``1 / limit`` per scalar channel, seconds per channel unit (0: the channel has no
+            limit; empty: none has).
 
         Returns
         -------
-        float
+        linear : float
+            m/s.
+        angular : float
+            rad/s.
+        load : float
             Seconds per demonstration second; 0 without scalar channels or limits.
         """
         st, d, a = self._state, self._d, self._a
-        # on Python floats, as path_speed: a handful of numbers each tick
-        load = 0.0
-        for rate, inverse in zip(st[d + 3 * a : 2 * d].tolist(), inverse_limits):
-            load = max(load, abs(rate) * inverse)
-        return load / self._durations[self._demo]
+        tau = self._durations[self._demo]
+        # on Python floats: a handful of numbers, where NumPy's per-call overhead would dominate; the
+        # positions' and the scalars' scaled velocities in one read (they are adjacent in the state)
+        z = st[d : 2 * d].tolist()
+        e = st[2 * d + 4 * a : 2 * d + 7 * a].tolist()
+        lin = ang = load = 0.0
+        for i in range(0, 3 * a, 3):
+            lin = max(lin, z[i] * z[i] + z[i + 1] * z[i + 1] + z[i + 2] * z[i + 2])
+            ang = max(ang, e[i] * e[i] + e[i + 1] * e[i + 1] + e[i + 2] * e[i + 2])
+        k = 3 * a  # the scalars' z after the positions'
+        for inverse in inverse_limits:
+            rate = abs(z[k]) * inverse
+            if rate > load:
+                load = rate
+            k += 1
+        return math.sqrt(lin) / tau, math.sqrt(ang) / tau, load / tau
 
     def get_state(self):
         """A copy of the full internal state (for tests and diagnostics): ``(demo, state vector)``."""

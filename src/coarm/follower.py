@@ -366,8 +366,8 @@ class Follower:
         # 1 / limit for the time scaling's rate cap (0: the channel does not cap it). A channel
         # demonstrated at rest is held at its one value by the range, and must not halt the follower
         self._scalar_inverse = [1.0 / r if 0.0 < r < math.inf else 0.0 for r in self._scalar_rate_limits]
-        if not any(self._scalar_inverse):
-            self._scalar_inverse = None
+        # per channel (low, high, rate limit): one tuple a channel for the guard's loop
+        self._scalar_guard = list(zip(*self._scalar_range, self._scalar_rate_limits))
         self._durations = dm.duration.tolist()  # tau_j, seconds: Python floats for the per-tick arithmetic
         self._follower_arc = follower_path_arc(dm)
         # per demonstration, its follower samples (times, positions (n, A, 3)): cheap target look-ups
@@ -656,8 +656,7 @@ class Follower:
         s = self.settings
         if dt <= 0.0:
             return
-        lin, ang = self.dmp.path_speed()
-        load = self.dmp.scalar_path_load(self._scalar_inverse) if self._scalar_inverse else 0.0
+        lin, ang, load = self.dmp.path_speeds(self._scalar_inverse)
         rate = self._rate
         step = s.rate_slew * dt
         if s.max_linear_acceleration > 0.0 and lin > 0.0:
@@ -682,10 +681,14 @@ class Follower:
         # the path speed over this step, extrapolated along the path from the last step
         last = self._last_step  # [path speeds lin, ang, scalar load at its start, demo seconds it travelled]
         d_lin, d_ang, d_load = lin - last[0], ang - last[1], load - last[3]
-        if last[2] > 1e-9 and (d_lin > 0.0 or d_ang > 0.0 or d_load > 0.0):
+        if last[2] > 1e-9:
             grow = rate * dt / last[2]
-            rate = min(rate, self._rate_limit(lin + max(d_lin, 0.0) * grow, ang + max(d_ang, 0.0) * grow,
-                                              load + max(d_load, 0.0) * grow))  # fmt: skip
+            if d_lin > 0.0 or d_ang > 0.0:
+                rate = min(rate, self._rate_limit(lin + max(d_lin, 0.0) * grow, ang + max(d_ang, 0.0) * grow))
+            if d_load > 0.0:  # inline, as it is rarely the binding limit: min(rate, 1 / grown load)
+                grown = load + d_load * grow
+                if rate * grown > 1.0:
+                    rate = 1.0 / grown
         last[0], last[1], last[2], last[3] = lin, ang, rate * dt, load
         self._rate = rate
         if s.synthesis == "dmp":
@@ -701,10 +704,10 @@ class Follower:
         Parameters
         ----------
         lin, ang : float
-            Path speeds at rate 1, m/s and rad/s (:meth:`~coarm.dmp.DMPIntegrator.path_speed`).
+            Path speeds at rate 1, m/s and rad/s (:meth:`~coarm.dmp.DMPIntegrator.path_speeds`).
         load : float
             The largest scalar channel's rate at rate 1 divided by its limit, seconds per demonstration
-            second (:meth:`~coarm.dmp.DMPIntegrator.scalar_path_load`; 0: no scalar limit).
+            second (:meth:`~coarm.dmp.DMPIntegrator.path_speeds`; 0: no scalar limit).
 
         Returns
         -------
@@ -965,27 +968,25 @@ class Follower:
         rate limit is the last line behind the time scaling's rate cap, and the
         ticks where it acts are counted in :attr:`guarded_ticks`.
         """
-        if not values:
-            return
-        low, high = self._scalar_range
-        limits = self._scalar_rate_limits
-        last = self._scalars.tolist()
+        out = self._scalars
         limited = False
-        for k, x in enumerate(values):
-            old = last[k]
-            if x != x:  # NaN (an infinity is clamped by the range below)
-                values[k] = old
-                limited = True
-                continue
-            x = min(max(x, low[k]), high[k])
+        k = 0
+        for x, old, (low, high, limit) in zip(values, out.tolist(), self._scalar_guard):
+            if not low <= x <= high:
+                if x != x:  # NaN: hold the last command
+                    x = old
+                    limited = True
+                else:  # an infinity too
+                    x = low if x < low else high
             if dt > 0.0:
-                reach = limits[k] * dt
-                if x > old + reach * (1.0 + 1e-6) + 1e-12:
+                reach = limit * dt
+                slack = reach * (1.0 + 1e-6) + 1e-12
+                if x - old > slack:
                     x, limited = old + reach, True
-                elif x < old - reach * (1.0 + 1e-6) - 1e-12:
+                elif old - x > slack:
                     x, limited = old - reach, True
-            values[k] = x
-        self._scalars[:] = values
+            out[k] = x  # item by item: for a channel or two cheaper than assigning a list
+            k += 1
         if limited and dt > 0.0:
             self.guarded_ticks += 1
 

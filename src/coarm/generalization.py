@@ -693,7 +693,7 @@ class BlendFollower(Follower):
                         target = max(r + max(r, s.catch_up_floor) * (gain - 1.0), 0.0)
                     else:
                         target = gain
-            lin, ang = integ.path_speed()
+            lin, ang, load = integ.path_speeds(self._scalar_inverse)
             rate = self._rates[j]
             step = s.rate_slew * dt
             if s.max_linear_acceleration > 0.0 and lin > 0.0:
@@ -704,7 +704,6 @@ class BlendFollower(Follower):
                                        step / dt)  # fmt: skip
                 target = min(target, limit)
             rate = min(max(target, rate - step), rate + step)
-            load = integ.scalar_path_load(self._scalar_inverse) if self._scalar_inverse else 0.0
             rate = min(rate, self._rate_limit(lin, ang, load))
             self._rates[j] = rate
             integ.step(dt, 1.0 / rate if rate > 1.0 / NU_HALTED else math.inf)
