@@ -28,8 +28,11 @@ Beyond the paper (each a setting, each measured by ``coarm evaluate``):
   scaling may not add more than ``max_linear_acceleration``; together with the
   DMPs' cross-fade on a switch this keeps acceleration bounded.
 * **Limits.** The rate is capped so the commanded follower speed stays within
-  ``max_linear_velocity`` and ``max_angular_velocity``: the follower slows along
-  its path rather than leaving it.
+  ``max_linear_velocity`` and ``max_angular_velocity``, and every scalar
+  channel's rate within ``max_scalar_rate_factor`` times its fastest
+  demonstrated rate: the follower slows along its path rather than leaving it.
+  A last-line guard holds the command to the same limits (and each scalar
+  channel to its demonstrated range) whatever the DMP state does.
 * **Holding.** A leader far from every demonstration (``unknown_distance``), a
   missing leader stream (``missing_timeout``) or ambiguous evidence (two
   demonstrations scoring within ``ambiguity_margin`` whose follower targets
@@ -97,6 +100,13 @@ class FollowerSettings(SettingsBase):
     max_angular_velocity: float = setting(3.0, "follower angular speed limit (0: none)", unit="rad/s", low=0.0)
     max_linear_acceleration: float = setting(
         3.0, "acceleration the time scaling may add (0: no limit)", unit="m/s^2", low=0.0
+    )
+    max_scalar_rate_factor: float = setting(
+        2.0,
+        "scalar channels (a grasper) move at most this many times their fastest demonstrated rate (0: no rate "
+        "limit; they stay within their demonstrated range whatever this is)",
+        unit="x demonstrated",
+        low=0.0,
     )
     synthesis: str = setting("dmp", "follower motion: DMPs, or the demonstrated pose at delta (an ablation)",
                              choices=("dmp", "pose-at-phase"))  # fmt: skip
@@ -346,6 +356,18 @@ class Follower:
         self._state_shape = (model.database.sample_state.shape[1],)
         self._leaders = tuple(model.task.leaders)
         self._limits = (s.max_linear_velocity, s.max_angular_velocity)
+        # the scalar channels' guard, as Python floats for the per-tick loop: each channel's demonstrated
+        # range, and its rate limit (units/s; inf: none). Scalars have no common unit (a jaw angle, a
+        # force): their limits can only come from what was demonstrated
+        low, high, fastest = scalar_channel_limits(dm)
+        self._scalar_range = (low.tolist(), high.tolist())
+        factor = s.max_scalar_rate_factor
+        self._scalar_rate_limits = [factor * r if factor > 0.0 else math.inf for r in fastest.tolist()]
+        # 1 / limit for the time scaling's rate cap (0: the channel does not cap it). A channel
+        # demonstrated at rest is held at its one value by the range, and must not halt the follower
+        self._scalar_inverse = [1.0 / r if 0.0 < r < math.inf else 0.0 for r in self._scalar_rate_limits]
+        # per channel (low, high, rate limit): one tuple a channel for the guard's loop
+        self._scalar_guard = list(zip(*self._scalar_range, self._scalar_rate_limits))
         self._durations = dm.duration.tolist()  # tau_j, seconds: Python floats for the per-tick arithmetic
         self._follower_arc = follower_path_arc(dm)
         # per demonstration, its follower samples (times, positions (n, A, 3)): cheap target look-ups
@@ -382,7 +404,7 @@ class Follower:
         self._started = False
         self._held_phase = 0.0
         self._leader_phase = 0.0
-        self._last_step = [0.0, 0.0, 0.0]
+        self._last_step = [0.0, 0.0, 0.0, 0.0]
         self.backward_ticks = 0
         self.gap_ticks = 0
         self.guarded_ticks = 0
@@ -559,6 +581,9 @@ class Follower:
         """Start again from rest (after a gap in the stream longer than ``max_gap``)."""
         self._rate = 0.0
         self._nu = NU_HALTED
+        # the command stood still through the gap: the velocity from before it is no longer the command's
+        # (a switch on this tick starts its convergence from the velocity it finds here)
+        self._velocity[:] = 0.0
 
     def _leader_array(self, leader_state, strict=False):
         """``leader_state`` as a float array of shape ``(7 L,)``, or a clear error saying what is wrong.
@@ -631,7 +656,7 @@ class Follower:
         s = self.settings
         if dt <= 0.0:
             return
-        lin, ang = self.dmp.path_speed()
+        lin, ang, load = self.dmp.path_speeds(self._scalar_inverse)
         rate = self._rate
         step = s.rate_slew * dt
         if s.max_linear_acceleration > 0.0 and lin > 0.0:
@@ -651,15 +676,20 @@ class Follower:
             rate -= step
         else:
             rate = target
-        rate = min(rate, self._rate_limit(lin, ang))
+        rate = min(rate, self._rate_limit(lin, ang, load))
         # the DMP step moves at the path speed of its end (semi-implicit Euler): allow for the growth of
         # the path speed over this step, extrapolated along the path from the last step
-        last = self._last_step  # [path speeds lin, ang at its start, demonstration seconds it travelled]
-        d_lin, d_ang = lin - last[0], ang - last[1]
-        if last[2] > 1e-9 and (d_lin > 0.0 or d_ang > 0.0):
+        last = self._last_step  # [path speeds lin, ang, scalar load at its start, demo seconds it travelled]
+        d_lin, d_ang, d_load = lin - last[0], ang - last[1], load - last[3]
+        if last[2] > 1e-9:
             grow = rate * dt / last[2]
-            rate = min(rate, self._rate_limit(lin + max(d_lin, 0.0) * grow, ang + max(d_ang, 0.0) * grow))
-        last[0], last[1], last[2] = lin, ang, rate * dt
+            if d_lin > 0.0 or d_ang > 0.0:
+                rate = min(rate, self._rate_limit(lin + max(d_lin, 0.0) * grow, ang + max(d_ang, 0.0) * grow))
+            if d_load > 0.0:  # inline, as it is rarely the binding limit: min(rate, 1 / grown load)
+                grown = load + d_load * grow
+                if rate * grown > 1.0:
+                    rate = 1.0 / grown
+        last[0], last[1], last[2], last[3] = lin, ang, rate * dt, load
         self._rate = rate
         if s.synthesis == "dmp":
             self._nu = 1.0 / rate if rate > 1.0 / NU_HALTED else NU_HALTED
@@ -668,14 +698,30 @@ class Follower:
             self._nu = 1.0
             self._held_phase = self._leader_phase if self._status == FOLLOWING else self._held_phase
 
-    def _rate_limit(self, lin, ang):
-        """The highest rate at which commanded speeds ``rate * (lin, ang)`` stay within the limits."""
+    def _rate_limit(self, lin, ang, load=0.0):
+        """The highest rate at which the commanded speeds stay within the limits.
+
+        Parameters
+        ----------
+        lin, ang : float
+            Path speeds at rate 1, m/s and rad/s (:meth:`~coarm.dmp.DMPIntegrator.path_speeds`).
+        load : float
+            The largest scalar channel's rate at rate 1 divided by its limit, seconds per demonstration
+            second (:meth:`~coarm.dmp.DMPIntegrator.path_speeds`; 0: no scalar limit).
+
+        Returns
+        -------
+        float
+            Demonstration seconds per second (``inf``: no limit).
+        """
         v_max, w_max = self._limits
         limit = math.inf
         if v_max > 0.0 and lin > 0.0:
             limit = v_max / lin
         if w_max > 0.0 and ang > 0.0:
             limit = min(limit, w_max / ang)
+        if load > 0.0:
+            limit = min(limit, 1.0 / load)
         return limit
 
     def _ambiguous(self, rec):
@@ -832,16 +878,19 @@ class Follower:
                 if dt > 0.0:
                     self._decay_offset(dt)
                 target = self._converged_target()
-            if dt > 0.0:
-                self._guard(dt, target)
-            else:
-                self._pose[:] = target
             self.dmp.read_velocity(self._velocity)
-            self._scalars[:] = self.dmp.scalars
+            scalars = self.dmp.scalars.tolist()
             if self._converging:
                 self._velocity[:, :3] += self._offset["velocity"]
                 self._velocity[:, 3:] += self._offset["spin"]
-                self._scalars += self._offset["scalars"]
+                scalars = [x + e for x, e in zip(scalars, self._offset["scalars"].tolist())]
+            if dt > 0.0:
+                self._guard(dt, target)  # where it limits the pose, the velocity becomes the limited motion's
+            else:
+                # a reset, the first tick, or the first after a gap: the command does not move on this tick
+                self._pose[:] = target
+                self._velocity[:] = 0.0
+            self._command_scalars(dt, scalars)
             self._limit_velocity()
             return
         # the ablation: the demonstrated pose at the leader's phase, no dynamics in between
@@ -872,10 +921,15 @@ class Follower:
         """Copy ``new`` (n_followers, 7) to the command, never moving faster than the velocity limits allow.
 
         The rate cap keeps a sound model within the limits on its own; this is the
-        last line for anything else (a damaged model, a numerical fault): the
-        command moves toward the DMP pose by at most ``max_linear_velocity * dt``
-        and ``max_angular_velocity * dt`` per tick, and never to a non-finite
-        pose. Ticks where it acted are counted in :attr:`guarded_ticks`.
+        last line for anything else (a damaged model, a numerical fault, the blend's
+        restart at the task start): the command moves toward ``new`` by at most
+        ``max_linear_velocity * dt`` and ``max_angular_velocity * dt`` per tick, and
+        never to a non-finite pose. Where it acts, the arm's velocity row becomes
+        the motion it commanded (pose difference over ``dt``; zero where it held),
+        not the velocity of the pose it did not reach. It bounds speed, not
+        acceleration: toward a target that jumped, the command goes from rest to
+        the limit in one tick. Ticks where it acted are counted in
+        :attr:`guarded_ticks`.
         """
         v_max, w_max = self._limits
         out = self._pose
@@ -894,11 +948,47 @@ class Follower:
             p = new[a]
             self.guarded_ticks += 1
             if not (step == step and angle < math.inf):
+                self._velocity[a] = 0.0
                 continue  # a non-finite pose: hold the last command
             f = min(1.0, v_max * dt / step) if v_max > 0.0 and step > 0.0 else 1.0
             out[a, :3] += f * (p[:3] - out[a, :3])
             g = min(1.0, w_max * dt / angle) if w_max > 0.0 and angle > 0.0 else 1.0
             out[a, 3:] = slerp(out[a, 3:], p[3:], g)
+            self._velocity[a] = _pose_rate(q, out[a].tolist(), dt)
+
+    def _command_scalars(self, dt, values):
+        """Write the scalar channels' targets ``values`` (a list of S floats) to the command, within the limits.
+
+        Each channel stays within its demonstrated range (min and max over all
+        demonstrations) and, over a tick ``dt`` > 0, moves at most its rate limit
+        (``max_scalar_rate_factor`` times its fastest demonstrated rate) times
+        ``dt``; a non-finite target holds the last command. The range is
+        expected to act on sound models too (a DMP fit overshoots a demonstrated
+        extreme by a little: -0.0006 rad of a grasper demonstrated from 0); the
+        rate limit is the last line behind the time scaling's rate cap, and the
+        ticks where it acts are counted in :attr:`guarded_ticks`.
+        """
+        out = self._scalars
+        limited = False
+        k = 0
+        for x, old, (low, high, limit) in zip(values, out.tolist(), self._scalar_guard):
+            if not low <= x <= high:
+                if x != x:  # NaN: hold the last command
+                    x = old
+                    limited = True
+                else:  # an infinity too
+                    x = low if x < low else high
+            if dt > 0.0:
+                reach = limit * dt
+                slack = reach * (1.0 + 1e-6) + 1e-12
+                if x - old > slack:
+                    x, limited = old + reach, True
+                elif old - x > slack:
+                    x, limited = old - reach, True
+            out[k] = x  # item by item: for a channel or two cheaper than assigning a list
+            k += 1
+        if limited and dt > 0.0:
+            self.guarded_ticks += 1
 
     # -- read-out ---------------------------------------------------------------------------
     @property
@@ -1096,6 +1186,28 @@ class Follower:
         return t, states
 
 
+def _pose_rate(old, new, dt):
+    """The velocity that takes pose ``old`` to ``new`` (7 floats each) in ``dt`` seconds.
+
+    Returns
+    -------
+    list of 6 float
+        Linear (m/s) and angular velocity (rad/s, world frame: ``new = exp(w dt / 2) old``).
+    """
+    w1, x1, y1, z1 = new[3], new[4], new[5], new[6]
+    w2, x2, y2, z2 = old[3], -old[4], -old[5], -old[6]
+    # the rotation vector of new * conj(old), on its near side, in floats as Follower._converge_onto
+    w = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+    x = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+    y = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+    z = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    norm_u = math.sqrt(x * x + y * y + z * z)
+    scale = 2.0 * math.atan2(norm_u, min(w, 1.0)) / norm_u / dt if norm_u > _LOG_SMALL else 2.0 / dt
+    return [(new[0] - old[0]) / dt, (new[1] - old[1]) / dt, (new[2] - old[2]) / dt, x * scale, y * scale, z * scale]
+
+
 def _time_stamp(t):
     """A tick's time stamp as a Python float, or a clear :class:`InputError` (not one real number)."""
     if isinstance(t, float):
@@ -1146,6 +1258,38 @@ def catch_up_limit(leader_phase, progress, duration, tempo, dt, deceleration):
         return math.inf
     half = 0.5 * deceleration * dt
     return tempo + min(behind / dt, math.sqrt(2.0 * deceleration * behind + half * half) - half)
+
+
+def scalar_channel_limits(dmps):
+    """Each scalar channel's demonstrated range and fastest demonstrated rate, over all demonstrations.
+
+    The rate is the largest ``|Δvalue / Δt|`` between consecutive samples of one
+    demonstration (none across the boundary between two). Measured on the
+    samples, not the fitted DMP: noise in a recording can only make it larger,
+    so the limit never slows a replay of what was demonstrated.
+
+    Parameters
+    ----------
+    dmps : FollowerDMPs
+
+    Returns
+    -------
+    low, high : ndarray, shape (n_scalars,)
+        Smallest and largest demonstrated value, in the channel's unit.
+    fastest : ndarray, shape (n_scalars,)
+        Channel units per second (0 for a channel demonstrated at one value).
+    """
+    values = dmps.sample_value[:, 3 * dmps.n_arms : dmps.n_linear]
+    if not values.shape[1]:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    step = np.abs(np.diff(values, axis=0))
+    dt = np.diff(dmps.sample_elapsed)
+    same = np.ones(len(dt), bool)
+    same[dmps.sample_offset[1:-1] - 1] = False  # the step from one demonstration's last sample to the next one's first
+    same &= dt > 0.0
+    rates = step[same] / dt[same, None]
+    fastest = rates.max(axis=0) if len(rates) else np.zeros(values.shape[1])
+    return values.min(axis=0), values.max(axis=0), fastest
 
 
 def follower_path_arc(dmps):
@@ -1283,6 +1427,7 @@ __all__ = [
     "TRACKING",
     "follower_path_arc",
     "nearest_progress",
+    "scalar_channel_limits",
     "slerp",
     "speed_factor",
 ]
