@@ -1487,3 +1487,28 @@ def test_the_tick_after_a_gap_reports_rest(peg, steady, generalization):
     assert np.linalg.norm(run.velocity[first - 1, 0, :3]) > 0.02  # it was moving
     assert np.array_equal(run.poses[first], run.poses[first - 1])  # and does not move on the tick after
     assert not run.velocity[first].any()
+
+
+def test_a_gap_during_a_convergence_leaves_it_at_rest():
+    """A gap longer than max_gap in the middle of a switch's convergence: the offset goes on from rest.
+
+    The endoscope's intent change switches while both followers move; the convergence onto the new path
+    carries the velocity difference as an offset. The command stood still through the gap, so that
+    velocity is no longer the command's and must not move it on after the gap.
+    """
+    demos = endoscope_task()
+    model = fit(demos)
+    e = standard_executions(demos)["intent-change"]
+    follower = model.follower()
+    gap_from = None
+    for i in range(len(e.t)):
+        if gap_from is not None and e.t[i] < gap_from + 0.5:
+            continue  # no ticks for 0.5 s
+        follower.step_into(float(e.t[i]), e.states[i])
+        if gap_from is None and follower._converging and np.abs(follower._offset["velocity"]).max() > 1e-4:
+            gap_from = float(e.t[i])
+        elif gap_from is not None:
+            break  # the first tick after the gap
+    assert gap_from is not None and follower.gap_ticks == 1
+    assert not follower._offset["velocity"].any() and not follower._offset["spin"].any()
+    assert not follower.velocity.any()

@@ -582,8 +582,13 @@ class Follower:
         self._rate = 0.0
         self._nu = NU_HALTED
         # the command stood still through the gap: the velocity from before it is no longer the command's
-        # (a switch on this tick starts its convergence from the velocity it finds here)
+        # (a switch on this tick starts its convergence from the velocity it finds here), nor is a
+        # convergence's: its offset goes on from rest where it stood
         self._velocity[:] = 0.0
+        off = self._offset
+        off["velocity"][:] = 0.0
+        off["spin"][:] = 0.0
+        off["scalar_rates"][:] = 0.0
 
     def _leader_array(self, leader_state, strict=False):
         """``leader_state`` as a float array of shape ``(7 L,)``, or a clear error saying what is wrong.
