@@ -295,6 +295,34 @@ def good_demos(tmp_path):
     return demos_file(tmp_path, LENGTHS)
 
 
+def test_fit_says_each_stage_with_its_time(good_demos, tmp_path, capsys):
+    # a fit of a million samples takes minutes: the terminal hears of the database and the DMPs as they end
+    path, _ = good_demos
+    status, _, lines = main(capsys, "fit", path, "-o", tmp_path / "m.npz")  # progress goes to stderr
+    assert status == 0
+    stages = [line for line in lines if line.startswith(("coarm fit: leader database: ", "coarm fit: follower DMPs: "))]
+    assert len(stages) == 2 and all(line.endswith(" s)") for line in stages), lines
+    assert lines.index(stages[0]) < lines.index(stages[1]) < len(lines) - 1  # before the 'wrote' line
+
+
+def test_fit_out_of_memory_is_one_line(good_demos, tmp_path, capsys, monkeypatch):
+    # a machine (or a container's limit) with less memory than the recording needs: one line, no traceback,
+    # no output file, and what a fit needs per sample
+    import coarm.model
+
+    def no_memory(*args, **kwargs):
+        raise MemoryError()
+
+    monkeypatch.setattr(coarm.model, "fit", no_memory)
+    path, _ = good_demos
+    out = tmp_path / "m.npz"
+    status, _, err = main(capsys, "fit", path, "-o", out)
+    # the reading's progress line, then the one error line
+    line = assert_error(status, err[1:], out)
+    assert err[0].startswith("coarm fit: 3 demonstrations")
+    assert line.startswith("coarm fit: error: out of memory: ") and "per sample" in line
+
+
 def test_fit_nan_cell(good_demos, tmp_path, capsys):
     path, lines = good_demos
     set_cell(lines, 9, "follower.qy", "nan")

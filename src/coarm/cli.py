@@ -173,7 +173,7 @@ def _fit_run(args):
     start = time.perf_counter()
     demos = _read_demos(args)
     _say("fit", f"{len(demos)} demonstrations, {demos.n_samples} samples ({time.perf_counter() - start:.1f} s)")
-    model = fit(demos, settings)
+    model = fit(demos, settings, progress=lambda line: _say("fit", line))
     for warning in fit_warnings(demos, settings):
         _say("fit", f"warning: {warning}")
     model.save(args.output)
@@ -661,9 +661,24 @@ def main(argv=None, own_process=False):
             raise
         print(f"coarm {args.command}: error: {e}", file=sys.stderr)
         return EXIT_ERROR
+    except MemoryError:
+        if args.debug:
+            raise
+        print(f"coarm {args.command}: error: out of memory{_MEMORY_HINTS.get(args.command, '')}", file=sys.stderr)
+        return EXIT_ERROR
     except KeyboardInterrupt:
         print(f"coarm {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+#: What a command needs memory for, said when it runs out (measured on this release's machine).
+_MEMORY_HINTS = {
+    "fit": (
+        ": reading and fitting demonstrations takes about 3 KB per sample at its peak (1.3 GiB for 441 601 samples"
+        " of one leader and one follower, twice that with two of each); fit fewer or shorter demonstrations, or"
+        " record them at a lower rate"
+    ),
+}
 
 
 def console():

@@ -15,6 +15,7 @@ import contextlib
 import dataclasses
 import json
 import math
+import time
 
 import numpy as np
 
@@ -560,13 +561,17 @@ def fit_min_samples(settings=None):
     return max(FIT_MIN_SAMPLES, settings.recognition.window)
 
 
-def fit(demos, settings=None):
+def fit(demos, settings=None, progress=None):
     """Learn a model from demonstrations: the leader database and the follower DMPs.
 
     Parameters
     ----------
     demos : DemonstrationSet
     settings : Settings, optional
+    progress : callable, optional
+        Called with one line of text as each of the two stages (the leader database, the
+        follower DMPs) ends, saying what it built and in how many seconds: a fit of a
+        million samples takes minutes (``coarm fit`` prints them).
 
     Returns
     -------
@@ -611,8 +616,17 @@ def fit(demos, settings=None):
             )
     _check_common_rate(demos)
     with one_blas_thread():
+        start = time.perf_counter()
         database = database_from_demonstrations(demos, settings.database)
+        if progress is not None:
+            progress(
+                f"leader database: {database.n_levels} levels, {len(database.level_nodes(-1))} last-level nodes "
+                f"({time.perf_counter() - start:.1f} s)"
+            )  # fmt: skip
+        start = time.perf_counter()
         dmps = fit_follower_dmps(demos, settings.dmp)
+        if progress is not None:
+            progress(f"follower DMPs: {dmps.n_demos} demonstrations ({time.perf_counter() - start:.1f} s)")
     return Model(demos.task, demos.labels, demos.sample_period, database, dmps, settings)
 
 
