@@ -21,6 +21,7 @@ from coarm.recognition import (
     _TIMING_HORIZON,
     _TRACK_KERNEL,
     GRID_TOLERANCE,
+    RUN_SMOOTHING,
     TRACKING,
     UNKNOWN,
     WAITING,
@@ -30,6 +31,7 @@ from coarm.recognition import (
     TempoRegression,
     _track_reference,
     leader_runs,
+    smoothed_leader_states,
 )
 from coarm.scenarios import OperatorProfile, endoscope_task, peg_transfer, simulate_operator
 from test_database import random_samples
@@ -381,11 +383,16 @@ def _check_runs(db, runs, tolerance):
         assert np.all(np.diff(db.sample_original[rows]) == 1)  # consecutive in time
         assert runs["lo"][r] == db.sample_elapsed[rows[0]] and runs["hi"][r] == db.sample_elapsed[rows[-1]]
         assert np.array_equal(runs["state"][r], db.sample_state[rows[0]])
-    # within a run every state is within the tolerance of the first
+    # within a run every state is within the tolerance of the first, raw or averaged over time
     run_of = np.repeat(np.arange(len(first)), ends - first)
     d = pose_distance(db.sample_state, runs["state"][run_of], db.position_weight, db.orientation_weight)
+    averaged = smoothed_leader_states(db)
+    d_averaged = pose_distance(averaged, averaged[first][run_of], db.position_weight, db.orientation_weight)
     # (arccos of the dot of two equal quaternions is up to ~3e-8 rad: 1e-9 m-equivalent)
-    assert np.all(d <= tolerance + 1e-8)
+    assert np.all((d <= tolerance + 1e-8) | (d_averaged <= tolerance + 1e-8))
+    # ... and on a clean recording (these are), the raw one alone: no run reaches across a dwell's edge
+    noise = np.median(pose_distance(db.sample_state, averaged, db.position_weight, db.orientation_weight))
+    assert np.all(d <= tolerance + 4.0 * noise + 1e-8)
     assert np.all(np.isfinite(runs["speed"])) and np.all(runs["speed"] >= 0)
     # next / prev: each demonstration's runs in time order, as a chain
     for d in np.unique(runs["demo"]):
@@ -404,7 +411,9 @@ def test_runs_on_random_databases(seed):
         _check_runs(db, runs, tolerance)
         if tolerance == 0.0:
             continue  # (equal quaternions are ~1e-9 apart through arccos: a zero tolerance splits a dwell)
-        # a dwell (the same pose repeated within a demonstration) is one run spanning it
+        # a dwell (the same pose repeated within a demonstration) is one run spanning it; where the
+        # recording is this rough (random poses: its 'noise', their distance from their average, is
+        # large), the averaged states can carry the run before it over the dwell's first samples
         same = np.all(states[1:] == states[:-1], axis=1) & (demo[1:] == demo[:-1])
         edges = np.flatnonzero(np.diff(np.concatenate([[0], same.astype(int), [0]])))
         dwells = [(a, b) for a, b in zip(edges[::2], edges[1::2]) if b - a >= 2]
@@ -413,7 +422,70 @@ def test_runs_on_random_databases(seed):
         position[db.sample_original] = np.arange(db.n_samples)
         for a, b in dwells:  # original samples a .. b are the same pose
             r = int(np.searchsorted(runs["first"], position[a], side="right")) - 1
-            assert runs["lo"][r] <= elapsed[a] and runs["hi"][r] >= elapsed[b]
+            if runs["hi"][r] < elapsed[b]:  # carried over: the next run spans the rest
+                assert runs["hi"][r] - elapsed[a] <= RUN_SMOOTHING + 1e-9
+                r = runs["next"][r]
+            assert runs["lo"][r] <= elapsed[a] + RUN_SMOOTHING + 1e-9 and runs["hi"][r] >= elapsed[b]
+
+
+def test_smoothed_leader_states_average_within_each_demonstration():
+    rng = np.random.default_rng(3)
+    states, demo, elapsed = random_samples(3, m=200, n_demos=2, n_arms=2, dwell=False)
+    db = build_database(states, demo, elapsed, DatabaseSettings(spread_threshold=2e-3, min_node_size=2))
+    assert np.array_equal(smoothed_leader_states(db, 0.0), db.sample_state)
+    # a brute-force moving average in time order, demonstration by demonstration, against the fast one
+    seconds = 0.02
+    k = int(round(seconds / float(np.median(np.diff(elapsed)[demo[1:] == demo[:-1]]))))
+    assert k >= 1
+    expect = np.empty_like(states)
+    for d in np.unique(demo):
+        rows = np.flatnonzero(demo == d)
+        own = states[rows].copy()
+        for o in range(3, own.shape[1], 7):  # sign-continuous quaternions
+            for i in range(1, len(own)):
+                if own[i, o : o + 4] @ own[i - 1, o : o + 4] < 0:
+                    own[i, o : o + 4] *= -1.0
+        for i in range(len(rows)):
+            window = own[max(i - k, 0) : i + k + 1].mean(axis=0)
+            for o in range(3, own.shape[1], 7):
+                window[o : o + 4] /= np.linalg.norm(window[o : o + 4])
+            expect[rows[i]] = window
+    got = np.empty_like(states)
+    got[db.sample_original] = smoothed_leader_states(db, seconds)
+    assert np.allclose(got, expect, atol=1e-12)
+    # sign flips in the input change nothing
+    flipped = states.copy()
+    flip = rng.random(len(flipped)) < 0.3
+    flipped[flip, 3:7] *= -1.0
+    db2 = build_database(flipped, demo, elapsed, DatabaseSettings(spread_threshold=2e-3, min_node_size=2))
+    got2 = np.empty_like(states)
+    got2[db2.sample_original] = smoothed_leader_states(db2, seconds)
+    for o in range(3, states.shape[1], 7):
+        dots = np.abs(np.sum(got[:, o : o + 4] * got2[:, o : o + 4], axis=1))
+        assert np.allclose(dots, 1.0, atol=1e-9)
+
+
+def test_a_noisy_recording_keeps_its_dwell_one_run(peg):
+    # 0.1 mm of sensor noise on the demonstrated leader, sample to sample 25 mm/s at 125 Hz: a dwell
+    # had become a scatter of one-sample runs timed as motion, through which the tracks ran about a
+    # quarter fast (the follower ended 0.18 of the task ahead on the steady execution)
+    demos, _ = peg
+    noisy = peg_transfer()
+    rng = np.random.default_rng(0)
+    for d in noisy:
+        d.arms["leader"].pose[:, :3] += rng.normal(0.0, 1e-4, d.arms["leader"].pose[:, :3].shape)
+    model = fit(noisy)
+    runs = leader_runs(model.database, model.settings.recognition.match_tolerance / 4.0)
+    # the rest at the start of each demonstration (about 1.3 s): a few runs, not a hundred, and slow
+    for j, d in enumerate(demos):
+        v = np.linalg.norm(np.diff(d.arms["leader"].position, axis=0), axis=1)
+        rest_end = d.elapsed[int(np.argmax(v > 1e-9))]
+        mine = np.flatnonzero((runs["demo"] == j) & (runs["hi"] < rest_end - 0.1))
+        assert len(mine) <= 3, len(mine)
+        assert np.all(runs["speed"][mine] < model.settings.recognition.tempo_speed)
+    e = simulate_operator(noisy, 0, OperatorProfile(), rate=500.0)
+    run = model.follower().run(e.t, e.states)
+    assert np.max(run.phase - e.phase) <= 0.02
 
 
 def test_runs_of_the_peg_transfer(peg):

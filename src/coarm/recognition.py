@@ -938,26 +938,83 @@ _IN_TOLERANCE_WEIGHT = 0.02
 #: Demonstration seconds either side of a track's prediction over which the leader's pose is
 #: read as a measurement of the time for the tempo filter.
 _TIMING_HORIZON = 0.5
+#: Seconds either side over which the demonstrated leader's path is averaged before it is cut into
+#: runs and its speed is taken. Sensor noise of 0.1 mm, sample to sample, reads as 25 mm/s at 125 Hz
+#: (faster than ``tempo_speed``) and scattered a dwell into one-sample runs, through which a track ran
+#: about a quarter fast: with 0.1 mm of noise in the demonstrations the built-in executions ended
+#: 0.15-0.24 of the task ahead, 56-87 mm p95 off. Averaged over 0.1 s the noise is a few mm/s.
+RUN_SMOOTHING = 0.05
 
 
-def leader_runs(database, tolerance):
+def smoothed_leader_states(database, seconds=RUN_SMOOTHING):
+    """The database's leader states averaged over ``seconds`` either side, within each demonstration.
+
+    Parameters
+    ----------
+    database : HierarchicalDatabase
+    seconds : float
+        Half-width of the moving average, seconds (0: the states as they are).
+
+    Returns
+    -------
+    ndarray, shape (m, 7 L)
+        In the database's sample order (as ``sample_state``); quaternions made sign-continuous
+        within each demonstration before they are averaged, then normalized.
+    """
+    db = database
+    m, width = db.sample_state.shape
+    order = np.empty(m, np.int64)
+    order[db.sample_original] = np.arange(m)  # time order -> database order
+    state = db.sample_state[order].copy()
+    demo = db.sample_demo[order]
+    elapsed = db.sample_elapsed[order]
+    same = demo[1:] == demo[:-1]
+    start = np.concatenate([[True], ~same])
+    first = np.maximum.accumulate(np.where(start, np.arange(m), 0))  # each sample's demo's first sample
+    last = np.empty(m, np.int64)
+    ends = np.flatnonzero(np.concatenate([~same, [True]]))
+    last[:] = np.repeat(ends, np.diff(np.concatenate([[-1], ends])))
+    for o in range(3, width, 7):  # sign-continuous quaternions within each demonstration
+        q = state[:, o : o + 4]
+        flips = np.concatenate([[0], (np.einsum("ij,ij->i", q[1:], q[:-1]) < 0.0) & same]).astype(np.int64)
+        parity = np.cumsum(flips)
+        parity -= parity[first]
+        q[parity % 2 == 1] *= -1.0
+    gaps = np.diff(elapsed)[same]
+    k = int(round(seconds / float(np.median(gaps)))) if seconds > 0.0 and len(gaps) else 0
+    if k > 0:
+        i = np.arange(m)
+        lo = np.maximum(i - k, first)
+        hi = np.minimum(i + k, last)
+        sums = np.concatenate([np.zeros((1, width)), np.cumsum(state, axis=0)])
+        state = (sums[hi + 1] - sums[lo]) / (hi - lo + 1)[:, None]
+        for o in range(3, width, 7):
+            state[:, o : o + 4] /= np.linalg.norm(state[:, o : o + 4], axis=1, keepdims=True)
+    return state[db.sample_original]
+
+
+def leader_runs(database, tolerance, smoothing=RUN_SMOOTHING):
     """Compress the last level's samples into *runs*: time-consecutive samples of one
-    demonstration in one node whose states stay within ``tolerance`` of the run's first.
+    demonstration in one node whose states, averaged over ``smoothing`` seconds either side
+    (:func:`smoothed_leader_states`), stay within ``tolerance`` of the run's first.
 
     A dwell becomes one run spanning an interval of time, so the tracks visit it
-    once instead of once per sample (a third of the built-in task is leader rest).
+    once instead of once per sample (a third of the built-in task is leader rest),
+    also where the recording is noisy.
 
     Parameters
     ----------
     database : HierarchicalDatabase
     tolerance : float
         Metres-equivalent.
+    smoothing : float
+        Seconds, see :data:`RUN_SMOOTHING`.
 
     Returns
     -------
     dict of ndarray
-        ``first`` (R,) sorted sample index of each run's first sample (its state
-        stands for the run, ``state`` (R, 7 L)), ``demo`` (R,), ``lo``, ``hi`` (R,)
+        ``first`` (R,) sorted sample index of each run's first sample (its averaged
+        state stands for the run, ``state`` (R, 7 L)), ``demo`` (R,), ``lo``, ``hi`` (R,)
         elapsed times of its first and last sample, ``speed`` (R,) the
         demonstrated leader's speed at its first sample (pose distance per
         second), ``next``, ``prev`` (R,) the run just after and just before it
@@ -968,7 +1025,7 @@ def leader_runs(database, tolerance):
     db = database
     lo_node, hi_node = int(db.level_offsets[-2]), int(db.level_offsets[-1])
     m = db.n_samples
-    state = db.sample_state
+    state = smoothed_leader_states(db, smoothing)
     # a run may continue from sample s to s + 1 only within a node, a demo and consecutive time
     node_of = np.repeat(np.arange(lo_node, hi_node), db.node_stop[lo_node:hi_node] - db.node_start[lo_node:hi_node])
     joinable = np.zeros(m, bool)
@@ -977,24 +1034,17 @@ def leader_runs(database, tolerance):
         & (db.sample_demo[1:] == db.sample_demo[:-1])
         & (db.sample_original[1:] == db.sample_original[:-1] + 1)
     )
-    starts = _run_starts(state, joinable, db, tolerance)
+    # the recording's noise, per demonstration: the median distance of its samples from their average
+    # (0 on a clean recording, where the runs are then the raw states' alone)
+    residual = pose_distance(db.sample_state, state, db.position_weight, db.orientation_weight)
+    noise = np.array([np.median(residual[db.sample_demo == d]) for d in range(db.n_demos)])
+    slack = tolerance + 4.0 * noise[db.sample_demo]
+    starts = _run_starts((db.sample_state, state, slack), joinable, db, tolerance)
     first = np.flatnonzero(starts)
-    # the demonstrated leader's speed at each sample (pose distance per second, central differences)
-    original = np.empty((m, state.shape[1]))
-    original[db.sample_original] = state
-    elapsed = np.empty(m)
-    elapsed[db.sample_original] = db.sample_elapsed
-    demo = np.empty(m, np.int64)
-    demo[db.sample_original] = db.sample_demo
-    step = np.zeros(m + 1)
-    same = demo[1:] == demo[:-1]
-    gap = np.where(same, np.diff(elapsed), 1.0)
-    moved = pose_distance(original[1:], original[:-1], db.position_weight, db.orientation_weight)
-    step[1:-1] = np.where(same, moved / gap, 0.0)
-    # a sample's speed: the mean of the steps on either side within its demonstration
-    ends = np.concatenate([[True], ~same, [True]])
-    both = (~ends[:-1]).astype(float) + (~ends[1:]).astype(float)
-    speed_original = (step[:-1] + step[1:]) / np.maximum(both, 1.0)
+    # the demonstrated leader's speed at each sample: the slower of its raw and averaged path's (on a
+    # clean recording the raw one, which the averaging would spread into the edges of a dwell; on a
+    # noisy one the averaged, where noise alone would read as motion)
+    speed_original = np.minimum(_sample_speed(db, db.sample_state), _sample_speed(db, state))
     last = np.concatenate([first[1:], [m]]) - 1
     run_node = node_of[first]
     node_start = np.zeros(db.n_nodes, np.int64)
@@ -1016,7 +1066,7 @@ def leader_runs(database, tolerance):
         "demo": np.ascontiguousarray(db.sample_demo[first], dtype=np.int64),
         "lo": np.ascontiguousarray(db.sample_elapsed[first], dtype=np.float64),
         "hi": np.ascontiguousarray(db.sample_elapsed[last], dtype=np.float64),
-        "state": np.ascontiguousarray(state[first], dtype=np.float64),
+        "state": np.ascontiguousarray(db.sample_state[first], dtype=np.float64),
         "speed": np.ascontiguousarray(speed_original[db.sample_original[first]], dtype=np.float64),
         "next": run_next,
         "prev": run_prev,
@@ -1025,28 +1075,64 @@ def leader_runs(database, tolerance):
     }
 
 
-def _run_starts(state, joinable, database, tolerance):
-    """Mark run starts: a run goes on while samples are joinable and its path stays within ``tolerance``.
+def _sample_speed(database, state):
+    """The demonstrated leader's speed at each sample of ``state`` (database order), pose distance per second.
 
-    The path length from the run's first sample bounds the distance to it, so
-    every sample of a run is within ``tolerance`` of the first (a run may end a
-    little earlier than the distance alone would allow, which only costs
-    compression).
+    Central differences in time order within each demonstration (one-sided at its ends); returned in
+    time order (indexed by ``database.sample_original``).
     """
-    m = len(state)
-    steps = np.zeros(m)
-    moved = pose_distance(state[1:], state[:-1], database.position_weight, database.orientation_weight)
-    steps[1:] = np.where(joinable[1:], moved, np.inf)
-    path = np.cumsum(np.where(np.isfinite(steps), steps, 0.0))
-    breaks = np.concatenate([np.flatnonzero(~np.isfinite(steps)), [m]])
+    db = database
+    m = db.n_samples
+    original = np.empty((m, state.shape[1]))
+    original[db.sample_original] = state
+    elapsed = np.empty(m)
+    elapsed[db.sample_original] = db.sample_elapsed
+    demo = np.empty(m, np.int64)
+    demo[db.sample_original] = db.sample_demo
+    step = np.zeros(m + 1)
+    same = demo[1:] == demo[:-1]
+    gap = np.where(same, np.diff(elapsed), 1.0)
+    moved = pose_distance(original[1:], original[:-1], db.position_weight, db.orientation_weight)
+    step[1:-1] = np.where(same, moved / gap, 0.0)
+    # a sample's speed: the mean of the steps on either side within its demonstration
+    ends = np.concatenate([[True], ~same, [True]])
+    both = (~ends[:-1]).astype(float) + (~ends[1:]).astype(float)
+    speed_original = (step[:-1] + step[1:]) / np.maximum(both, 1.0)
+    return speed_original
+
+
+def _run_starts(states, joinable, database, tolerance):
+    """Mark run starts: a run goes on while samples are joinable and within ``tolerance`` of its first.
+
+    ``states`` is the raw states and the averaged ones (:func:`smoothed_leader_states`), both
+    (m, 7 L) in database order, and a per-sample slack (m,): a sample is within the tolerance if
+    its raw state is, or if its averaged state is and its raw state within the slack of the run's
+    first sample's (the tolerance plus four times the recording's noise: on a clean recording
+    the raw states alone decide; on a noisy one the averaged states keep a dwell one run, where
+    the raw ones would cut it into runs of a sample or two). The distance to the first, not the
+    path length from it: noise wanders about the pose and adds up along a path.
+    """
+    raw, averaged, slack = states
+    m = len(raw)
+    wp, wq = database.position_weight, database.orientation_weight
+    breaks = np.concatenate([np.flatnonzero(~joinable[1:]) + 1, [m]])
     starts = np.zeros(m, bool)
     starts[0] = True
     starts[breaks[:-1]] = True
     segment_end = breaks[np.searchsorted(breaks, np.arange(m), side="right")]
     s = 0
     while s < m:  # one step per run, not per sample
-        end = min(int(np.searchsorted(path, path[s] + tolerance, side="right")), int(segment_end[s]))
-        end = max(end, s + 1)
+        stop = int(segment_end[s])
+        end = s + 1
+        while end < stop:  # in pieces: a long dwell is one run, a motion many short ones
+            piece = min(stop, end + 256)
+            d_raw = pose_distance(raw[end:piece], raw[s], wp, wq)
+            d_averaged = pose_distance(averaged[end:piece], averaged[s], wp, wq)
+            beyond = np.flatnonzero((d_raw > tolerance) & ((d_averaged > tolerance) | (d_raw > slack[s])))
+            if len(beyond):
+                end += int(beyond[0])
+                break
+            end = piece
         if end < m:
             starts[end] = True
         s = end
