@@ -644,3 +644,34 @@ def test_tempo_into_a_dwell_at_demonstration_speed(rate):
     assert np.all(np.abs(lag) < 0.01), (lag.min(), lag.max())
     error = np.linalg.norm(run.states[:, :3] - truth, axis=1)
     assert error[t > 1.0].max() < 5e-3
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_run_starts_loop_matches_numpy(seed, monkeypatch):
+    # the compiled loop (run as Python where numba is absent) against the NumPy form, on a noisy
+    # recording (the averaged states decide there) and a rough random one
+    import coarm.recognition as R
+
+    if R._ROW_DISTANCE is None:
+        monkeypatch.setattr(R, "_ROW_DISTANCE", R._row_distance)
+    states, demo, elapsed = random_samples(seed, m=300, n_demos=3, n_arms=1 + seed % 2, dwell=True)
+    rng = np.random.default_rng(seed)
+    noisy = states.copy()
+    for o in range(0, states.shape[1], 7):
+        noisy[:, o : o + 3] += rng.normal(0.0, 1e-4, (len(states), 3))
+    for data in (states, noisy):
+        db = build_database(data, demo, elapsed, DatabaseSettings(spread_threshold=2e-3, min_node_size=2))
+        lo_node, hi_node = int(db.level_offsets[-2]), int(db.level_offsets[-1])
+        node_of = np.repeat(np.arange(lo_node, hi_node), db.node_stop[lo_node:hi_node] - db.node_start[lo_node:hi_node])
+        joinable = np.zeros(db.n_samples, bool)
+        joinable[1:] = (node_of[1:] == node_of[:-1]) & (db.sample_demo[1:] == db.sample_demo[:-1])
+        averaged = smoothed_leader_states(db)
+        slack = np.full(db.n_samples, 4e-4)
+        for tolerance in (2.5e-4, 1e-3):
+            expect = R._run_starts_numpy((db.sample_state, averaged, slack), joinable, db, tolerance)
+            breaks = np.concatenate([np.flatnonzero(~joinable[1:]) + 1, [db.n_samples]])
+            segment_end = breaks[np.searchsorted(breaks, np.arange(db.n_samples), side="right")]
+            got = np.zeros(db.n_samples, np.bool_)
+            R._run_starts_loop(db.sample_state, averaged, slack, segment_end, tolerance, db.n_arms,
+                               db.position_weight, db.orientation_weight, got)  # fmt: skip
+            assert np.array_equal(got, expect)

@@ -1101,7 +1101,7 @@ def _sample_speed(database, state):
     return speed_original
 
 
-def _run_starts(states, joinable, database, tolerance):
+def _run_starts_numpy(states, joinable, database, tolerance):
     """Mark run starts: a run goes on while samples are joinable and within ``tolerance`` of its first.
 
     ``states`` is the raw states and the averaged ones (:func:`smoothed_leader_states`), both
@@ -1124,8 +1124,10 @@ def _run_starts(states, joinable, database, tolerance):
     while s < m:  # one step per run, not per sample
         stop = int(segment_end[s])
         end = s + 1
-        while end < stop:  # in pieces: a long dwell is one run, a motion many short ones
-            piece = min(stop, end + 256)
+        size = 4
+        while end < stop:  # in growing pieces: a motion makes many short runs, a dwell one long one
+            piece = min(stop, end + size)
+            size *= 4
             d_raw = pose_distance(raw[end:piece], raw[s], wp, wq)
             d_averaged = pose_distance(averaged[end:piece], averaged[s], wp, wq)
             beyond = np.flatnonzero((d_raw > tolerance) & ((d_averaged > tolerance) | (d_raw > slack[s])))
@@ -1136,6 +1138,42 @@ def _run_starts(states, joinable, database, tolerance):
         if end < m:
             starts[end] = True
         s = end
+    return starts
+
+
+def _run_starts_loop(raw, averaged, slack, segment_end, tolerance, n_arms, wp, wq, starts):
+    """:func:`_run_starts_numpy` as loops, sample by sample (compiled with numba: one call per
+    run was most of the time of building a follower)."""
+    m = raw.shape[0]
+    s = 0
+    while s < m:
+        starts[s] = True
+        stop = segment_end[s]
+        end = s + 1
+        while end < stop:
+            d_raw = _ROW_DISTANCE(raw, end, raw[s], n_arms, wp, wq)
+            if d_raw > tolerance and (
+                d_raw > slack[s] or _ROW_DISTANCE(averaged, end, averaged[s], n_arms, wp, wq) > tolerance
+            ):
+                break
+            end += 1
+        s = end
+
+
+def _run_starts(states, joinable, database, tolerance):
+    """Mark run starts (see :func:`_run_starts_numpy`); compiled where numba is, else in NumPy."""
+    if _RUN_STARTS is None or resolve_backend("auto") != "numba":
+        return _run_starts_numpy(states, joinable, database, tolerance)
+    raw, averaged, slack = states
+    m = len(raw)
+    breaks = np.concatenate([np.flatnonzero(~joinable[1:]) + 1, [m]])
+    segment_end = breaks[np.searchsorted(breaks, np.arange(m), side="right")]
+    starts = np.zeros(m, np.bool_)
+    _RUN_STARTS(
+        np.ascontiguousarray(raw, dtype=np.float64), np.ascontiguousarray(averaged, dtype=np.float64),
+        np.ascontiguousarray(slack, dtype=np.float64), segment_end.astype(np.int64), float(tolerance),
+        int(database.n_arms), float(database.position_weight), float(database.orientation_weight), starts,
+    )  # fmt: skip
     return starts
 
 
@@ -1332,6 +1370,7 @@ def _row_distance(states, r, y, n_arms, wp, wq):
 
 
 _ROW_DISTANCE = jit(_row_distance)
+_RUN_STARTS = jit(_run_starts_loop)
 _ALONG_PATH = jit(_along_path)
 _PATH_TIME = jit(_path_time)
 
