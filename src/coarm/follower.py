@@ -803,17 +803,7 @@ class Follower:
         # rotation vector r of q_old * conj(q_new), on its near side: command = exp(r / 2) * DMP. Per arm in
         # floats, as geometry's quaternion_product / quaternion_log do it (a switch's tick is short of time)
         for arm, (p, q) in enumerate(zip(old_pose[:, 3:].tolist(), new_pose[:, 3:].tolist())):
-            w1, x1, y1, z1 = p
-            w2, x2, y2, z2 = q[0], -q[1], -q[2], -q[3]
-            w = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
-            x = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
-            y = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
-            z = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
-            if w < 0.0:
-                w, x, y, z = -w, -x, -y, -z
-            norm_u = math.sqrt(x * x + y * y + z * z)
-            scale = math.atan2(norm_u, min(max(w, -1.0), 1.0)) / norm_u if norm_u > _LOG_SMALL else 1.0
-            off["rotation"][arm] = (2.0 * (x * scale), 2.0 * (y * scale), 2.0 * (z * scale))
+            off["rotation"][arm] = _rotation_between(p, q)
         off["velocity"][:] = old_velocity[:, :3] - rate * path[:, :3]
         off["spin"][:] = old_velocity[:, 3:] - rate * path[:, 3:]
         off["scalars"][:] = old_scalars - dmp.scalars
@@ -1199,9 +1189,23 @@ def _pose_rate(old, new, dt):
     list of 6 float
         Linear (m/s) and angular velocity (rad/s, world frame: ``new = exp(w dt / 2) old``).
     """
-    w1, x1, y1, z1 = new[3], new[4], new[5], new[6]
-    w2, x2, y2, z2 = old[3], -old[4], -old[5], -old[6]
-    # the rotation vector of new * conj(old), on its near side, in floats as Follower._converge_onto
+    x, y, z = _rotation_between(new[3:], old[3:])
+    return [(new[0] - old[0]) / dt, (new[1] - old[1]) / dt, (new[2] - old[2]) / dt, x / dt, y / dt, z / dt]
+
+
+def _rotation_between(p, q):
+    """The rotation vector of ``p * conj(q)`` on its near side (4 floats each, w first), in floats.
+
+    As geometry's ``quaternion_product`` and ``quaternion_log`` compute it, without their arrays:
+    this runs on a switch's tick and wherever the guard moves a pose, which are short of time.
+
+    Returns
+    -------
+    tuple of 3 float
+        Radians, world frame: ``p = exp(r / 2) q``.
+    """
+    w1, x1, y1, z1 = p
+    w2, x2, y2, z2 = q[0], -q[1], -q[2], -q[3]
     w = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
     x = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
     y = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
@@ -1209,8 +1213,8 @@ def _pose_rate(old, new, dt):
     if w < 0.0:
         w, x, y, z = -w, -x, -y, -z
     norm_u = math.sqrt(x * x + y * y + z * z)
-    scale = 2.0 * math.atan2(norm_u, min(w, 1.0)) / norm_u / dt if norm_u > _LOG_SMALL else 2.0 / dt
-    return [(new[0] - old[0]) / dt, (new[1] - old[1]) / dt, (new[2] - old[2]) / dt, x * scale, y * scale, z * scale]
+    scale = 2.0 * math.atan2(norm_u, min(w, 1.0)) / norm_u if norm_u > _LOG_SMALL else 2.0
+    return x * scale, y * scale, z * scale
 
 
 def _time_stamp(t):
