@@ -1551,28 +1551,20 @@ class DMPIntegrator:
         return out
 
     def path_speed(self):
-        """Fastest linear and angular speed over the arms if replayed at rate 1 (``nu = 1``).
-
-        ``|z| / tau_j`` and ``|eta| / tau_j`` per arm: the commanded speeds are these
-        times the rate, which is how a controller caps the rate to keep within
-        velocity limits without leaving the path.
-
-        Returns
-        -------
-        linear : float
-            m/s.
-        angular : float
-            rad/s.
-        """
+        """``(linear, angular)``: the first two of :meth:`path_speeds`."""
         return self.path_speeds()[:2]
 
     def path_speeds(self, inverse_limits=()):
-        """:meth:`path_speed`, and the scalar channels' rates at rate 1 against their limits.
+        """Fastest linear and angular speed over the arms if replayed at rate 1 (``nu = 1``), and the
+        scalar channels' rates at rate 1 against their limits.
 
-        The scalar part is ``max_k |z_k| / tau_j * inverse_limits[k]`` over the
-        scalar channels' scaled velocities ``z_k``: the commanded scalar rates are
-        the rate times ``|z_k| / tau_j``, so a rate up to ``1 / load`` keeps every
-        channel within its limit, as ``v_max / linear`` keeps the speed.
+        ``|z| / tau_j`` and ``|eta| / tau_j`` per arm: the commanded speeds are these
+        times the rate, which is how a controller caps the rate to keep within
+        velocity limits without leaving the path. The scalar part is
+        ``max_k |z_k| / tau_j * inverse_limits[k]`` over the scalar channels' scaled
+        velocities ``z_k``: the commanded scalar rates are the rate times
+        ``|z_k| / tau_j``, so a rate up to ``1 / load`` keeps every channel within
+        its limit, as ``v_max / linear`` keeps the speed.
 
         Parameters
         ----------

@@ -360,14 +360,13 @@ class Follower:
         # range, and its rate limit (units/s; inf: none). Scalars have no common unit (a jaw angle, a
         # force): their limits can only come from what was demonstrated
         low, high, fastest = scalar_channel_limits(dm)
-        self._scalar_range = (low.tolist(), high.tolist())
         factor = s.max_scalar_rate_factor
-        self._scalar_rate_limits = [factor * r if factor > 0.0 else math.inf for r in fastest.tolist()]
+        rate_limits = [factor * r if factor > 0.0 else math.inf for r in fastest.tolist()]
         # 1 / limit for the time scaling's rate cap (0: the channel does not cap it). A channel
         # demonstrated at rest is held at its one value by the range, and must not halt the follower
-        self._scalar_inverse = [1.0 / r if 0.0 < r < math.inf else 0.0 for r in self._scalar_rate_limits]
+        self._scalar_inverse = [1.0 / r if 0.0 < r < math.inf else 0.0 for r in rate_limits]
         # per channel (low, high, rate limit): one tuple a channel for the guard's loop
-        self._scalar_guard = list(zip(*self._scalar_range, self._scalar_rate_limits))
+        self._scalar_guard = list(zip(low.tolist(), high.tolist(), rate_limits))
         self._durations = dm.duration.tolist()  # tau_j, seconds: Python floats for the per-tick arithmetic
         self._follower_arc = follower_path_arc(dm)
         # per demonstration, its follower samples (times, positions (n, A, 3)): cheap target look-ups

@@ -971,9 +971,8 @@ def smoothed_leader_states(database, seconds=RUN_SMOOTHING):
     same = demo[1:] == demo[:-1]
     start = np.concatenate([[True], ~same])
     first = np.maximum.accumulate(np.where(start, np.arange(m), 0))  # each sample's demo's first sample
-    last = np.empty(m, np.int64)
     ends = np.flatnonzero(np.concatenate([~same, [True]]))
-    last[:] = np.repeat(ends, np.diff(np.concatenate([[-1], ends])))
+    last = np.repeat(ends, np.diff(np.concatenate([[-1], ends])))  # ... and its last
     for o in range(3, width, 7):  # sign-continuous quaternions within each demonstration
         q = state[:, o : o + 4]
         flips = np.concatenate([[0], (np.einsum("ij,ij->i", q[1:], q[:-1]) < 0.0) & same]).astype(np.int64)
@@ -995,8 +994,9 @@ def smoothed_leader_states(database, seconds=RUN_SMOOTHING):
 
 def leader_runs(database, tolerance, smoothing=RUN_SMOOTHING):
     """Compress the last level's samples into *runs*: time-consecutive samples of one
-    demonstration in one node whose states, averaged over ``smoothing`` seconds either side
-    (:func:`smoothed_leader_states`), stay within ``tolerance`` of the run's first.
+    demonstration in one node whose states stay within ``tolerance`` of the run's first, as
+    recorded or, on a noisy recording, averaged over ``smoothing`` seconds either side
+    (:func:`smoothed_leader_states`, :func:`_run_starts_numpy`).
 
     A dwell becomes one run spanning an interval of time, so the tracks visit it
     once instead of once per sample (a third of the built-in task is leader rest),
@@ -1013,12 +1013,12 @@ def leader_runs(database, tolerance, smoothing=RUN_SMOOTHING):
     Returns
     -------
     dict of ndarray
-        ``first`` (R,) sorted sample index of each run's first sample (its averaged
-        state stands for the run, ``state`` (R, 7 L)), ``demo`` (R,), ``lo``, ``hi`` (R,)
+        ``first`` (R,) sorted sample index of each run's first sample (its state
+        stands for the run, ``state`` (R, 7 L)), ``demo`` (R,), ``lo``, ``hi`` (R,)
         elapsed times of its first and last sample, ``speed`` (R,) the
         demonstrated leader's speed at its first sample (pose distance per
-        second), ``next``, ``prev`` (R,) the run just after and just before it
-        in time within its demonstration (-1 at either end), and
+        second; the slower of the raw and the averaged path's), ``next``, ``prev``
+        (R,) the run just after and just before it in time within its demonstration (-1 at either end), and
         ``node_start``, ``node_stop`` (N,): the runs of each last-level node
         (empty ranges for the other nodes).
     """
@@ -1115,13 +1115,11 @@ def _run_starts_numpy(states, joinable, database, tolerance):
     raw, averaged, slack = states
     m = len(raw)
     wp, wq = database.position_weight, database.orientation_weight
-    breaks = np.concatenate([np.flatnonzero(~joinable[1:]) + 1, [m]])
+    segment_end = _segment_end(joinable)
     starts = np.zeros(m, bool)
-    starts[0] = True
-    starts[breaks[:-1]] = True
-    segment_end = breaks[np.searchsorted(breaks, np.arange(m), side="right")]
     s = 0
     while s < m:  # one step per run, not per sample
+        starts[s] = True
         stop = int(segment_end[s])
         end = s + 1
         size = 4
@@ -1135,10 +1133,15 @@ def _run_starts_numpy(states, joinable, database, tolerance):
                 end += int(beyond[0])
                 break
             end = piece
-        if end < m:
-            starts[end] = True
         s = end
     return starts
+
+
+def _segment_end(joinable):
+    """Per sample, the first sample after it that no run may join it to (``joinable`` false), or m."""
+    m = len(joinable)
+    breaks = np.concatenate([np.flatnonzero(~joinable[1:]) + 1, [m]])
+    return breaks[np.searchsorted(breaks, np.arange(m), side="right")]
 
 
 def _run_starts_loop(raw, averaged, slack, segment_end, tolerance, n_arms, wp, wq, starts):
@@ -1165,10 +1168,8 @@ def _run_starts(states, joinable, database, tolerance):
     if _RUN_STARTS is None or resolve_backend("auto") != "numba":
         return _run_starts_numpy(states, joinable, database, tolerance)
     raw, averaged, slack = states
-    m = len(raw)
-    breaks = np.concatenate([np.flatnonzero(~joinable[1:]) + 1, [m]])
-    segment_end = breaks[np.searchsorted(breaks, np.arange(m), side="right")]
-    starts = np.zeros(m, np.bool_)
+    segment_end = _segment_end(joinable)
+    starts = np.zeros(len(raw), np.bool_)
     _RUN_STARTS(
         np.ascontiguousarray(raw, dtype=np.float64), np.ascontiguousarray(averaged, dtype=np.float64),
         np.ascontiguousarray(slack, dtype=np.float64), segment_end.astype(np.int64), float(tolerance),
