@@ -1092,19 +1092,26 @@ e = standard_executions(demos, seed=0)["intent-change"]
 if mode == "save":
     follower = fit(demos).follower(generalization=generalization)
     before = [len(k.signatures) for k in kernels]
+    demo = np.zeros(len(e.t), np.int64)
     for i in range(len(e.t)):  # the intent change switches demonstrations on the way
         follower.step_into(e.t[i], e.states[i])
+        demo[i] = follower.demo
     after = [len(k.signatures) for k in kernels]
+    # saved once started, shortly before the intent change's switch: the new process makes that switch
+    started = int(np.flatnonzero(demo >= 0)[0]) if (demo >= 0).any() else 0
+    changes = np.flatnonzero(np.diff(demo[started:]) != 0)
+    assert len(changes), "the intent change made no switch"
+    stop = max(started + int(changes[0]) - 10, started + 1)
     follower.reset()
-    for i in range(len(e.t) // 2):
+    for i in range(stop):
         follower.step_into(e.t[i], e.states[i])
     with open(path, "wb") as f:
-        pickle.dump(follower, f)
+        pickle.dump((follower, stop), f)
 else:
     with open(path, "rb") as f:
-        follower = pickle.load(f)
+        follower, stop = pickle.load(f)
     before = [len(k.signatures) for k in kernels]
-    for i in range(len(e.t) // 2, len(e.t)):
+    for i in range(stop, len(e.t)):
         follower.step_into(e.t[i], e.states[i])
     after = [len(k.signatures) for k in kernels]
 print([k.py_func.__name__ for k, a, b in zip(kernels, before, after) if a != b])
@@ -1116,7 +1123,11 @@ def test_no_kernel_compiles_on_the_control_path(tmp_path):
     # in a process of its own (in this one, other tests have compiled everything already): after
     # model.follower(), and after unpickling a follower in a new process, no tick compiles or loads a
     # kernel. The switch's nearest-sample search was warmed up on a read-only pose, which numba types
-    # apart from the writable one the tick passes: the first switch compiled on the control path.
+    # apart from the writable one the tick passes: the first switch compiled on the control path. And
+    # the DMP read-out was warmed up only inside the step kernel: compiled afresh, a caller registers
+    # its callee's signature, but loaded from numba's cache (as here, the save process having written
+    # it) it does not, and an unpickled follower's first switch loaded the read-out (2.7 ms), so the
+    # follower is saved shortly before the intent change's switch.
     import subprocess
     import sys
 

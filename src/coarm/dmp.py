@@ -1333,7 +1333,10 @@ class DMPIntegrator:
         scratch[2 * self._d : 2 * self._d + 4 * self._a : 4] = 1.0  # unit quaternions
         scratch[lay["fade"]] = 0.5
         self._run_drive(scratch, 0)
-        self._run_step(scratch, 1e-3, 1.0, 0, self._out.copy())
+        out = self._out.copy()
+        self._run_step(scratch, 1e-3, 1.0, 0, out)
+        # the read-out is also called on its own (a reset, a switch): its entry point compiles separately
+        self._run_readout(scratch, out)
 
     def _run_step(self, state, dt, rate, j, out):
         dm = self.dmps
@@ -1344,8 +1347,10 @@ class DMPIntegrator:
         else:
             _step_numpy(*args, self._psi, out)
 
-    def _run_readout(self):
-        args = (self._state, self._demo, self._d, self._a, self._meta, self._out)
+    def _run_readout(self, state=None, out=None):
+        state = self._state if state is None else state
+        out = self._out if out is None else out
+        args = (state, self._demo, self._d, self._a, self._meta, out)
         if self.backend == "numba":
             _readout_kernel(*args)
         else:
