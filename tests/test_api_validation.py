@@ -268,6 +268,21 @@ def test_step_refuses_complex_and_text_leader_states(demos):
     f.step(0.002, list(pose))
 
 
+def test_run_refuses_complex_text_and_boolean_streams(demos):
+    # run() cast whole streams with dtype=float: an imaginary part dropped with a warning, "0.5" and
+    # True read as numbers, where step() and step_into() refuse them
+    f = coarm.fit(demos).follower()
+    t = demos[0].t[:20] - demos[0].t[0]
+    states = demos[0].arms["leader"].pose[:20]
+    for bad_t, bad_states in ((t + 0j, states), (t, states + 1j), (t.astype(str), states), (t, states.astype(str)),
+                              (t > 0, states), (t, states > 0), (t, np.ma.masked_array(states + 1j))):  # fmt: skip
+        with pytest.raises(InputError, match="must be real numbers"):
+            f.run(bad_t, bad_states)
+    ok = f.run(t.astype(np.float32), states.astype(np.float32))  # any real dtype is fine
+    assert ok.poses.shape[0] == 20
+    f.run(list(t), states.tolist())
+
+
 def test_a_leader_arm_name_given_as_a_string_is_one_arm(tmp_path):
     from coarm.io import read_leader_stream, write_leader_stream_csv
 

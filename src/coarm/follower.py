@@ -1159,13 +1159,18 @@ class Follower:
     def _stream_arrays(self, t, states):
         """``t`` (k,) and ``states`` (k, 7 L) as float arrays, or a clear :class:`InputError`."""
         try:
-            t = np.asarray(t, dtype=float)
+            t = _real_array(t, "t")
+        except InputError:
+            raise
         except (TypeError, ValueError):
             raise InputError(f"t must be a 1-D array of time stamps (seconds), got {repr(t)[:60]}") from None
         try:
             if isinstance(states, np.ma.MaskedArray):  # a masked entry is a missing sample (as in step)
+                _real_array(states.data, "states")
                 states = np.ma.filled(np.ma.asarray(states, dtype=float), np.nan)
-            states = np.asarray(states, dtype=float)
+            states = _real_array(states, "states")
+        except InputError:
+            raise
         except (TypeError, ValueError):
             raise InputError(f"states must be a 2-D array of leader states, got {repr(states)[:60]}") from None
         if t.ndim != 1:
@@ -1178,6 +1183,18 @@ class Follower:
         if len(states) != len(t):
             raise InputError(f"t has {len(t)} time stamps but states has {len(states)} rows: one row per tick")
         return t, states
+
+
+def _real_array(values, name):
+    """``values`` as a float array; :class:`InputError` for complex numbers, text, booleans or objects.
+
+    As the per-tick checks do: ``np.asarray(..., dtype=float)`` would drop an imaginary part with
+    only a warning and read ``"0.5"`` or ``True`` as numbers.
+    """
+    raw = np.asarray(values)
+    if raw.dtype.kind not in "fiu":
+        raise InputError(f"{name} must be real numbers (float), got an array of {raw.dtype}")
+    return np.asarray(raw, dtype=float)
 
 
 def _pose_rate(old, new, dt):
