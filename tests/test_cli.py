@@ -176,6 +176,20 @@ def test_follow_skips_numbas_blas_probe_only_in_its_own_process(files, tmp_path)
     assert found["main"] == ["0", "True", "True"]
 
 
+def test_follow_says_when_numba_is_missing(files, tmp_path, capsys, monkeypatch):
+    # the NumPy fallback ran silently: a user timing their loop on it would blame the method
+    from coarm import compiled
+
+    _, model, leader = files
+    status, _, err = main(capsys, "follow", model, leader, "-o", tmp_path / "a.csv")
+    assert status == 0 and ("numba is not installed" in err[0]) == (not HAVE_NUMBA), err
+    monkeypatch.setattr(compiled, "HAVE_NUMBA", False)
+    monkeypatch.delenv("COARM_BACKEND", raising=False)
+    status, _, err = main(capsys, "follow", model, leader, "-o", tmp_path / "b.csv")
+    assert status == 0 and len(err) == 1, err
+    assert "numba is not installed: the NumPy kernels ran, too slow for a control loop" in err[0], err
+
+
 def test_follow_hints_at_units_when_the_leader_is_never_known(files, tmp_path, capsys):
     # the common mistakes with one's own recordings: millimetres, or quaternions scalar last
     _, model, leader = files

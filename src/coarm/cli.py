@@ -299,6 +299,11 @@ def _follow_run(args):
         )
     if missing:
         notes.append(f"{missing} missing leader samples")
+    from . import compiled
+
+    if follower.recognizer.backend == "numpy" and not compiled.HAVE_NUMBA:
+        notes.append("numba is not installed: the NumPy kernels ran, too slow for a control loop "
+                     "(pip install 'coarm[fast]')")  # fmt: skip
     holding = {name: n for name, n in held.items() if name.startswith("holding") and n}
     if holding:
         notes.append("held " + ", ".join(f"{n} ticks {name[8:]}" for name, n in holding.items()))
