@@ -1523,3 +1523,35 @@ def test_a_gap_during_a_convergence_leaves_it_at_rest():
     assert gap_from is not None and follower.gap_ticks == 1
     assert not follower._offset["velocity"].any() and not follower._offset["spin"].any()
     assert not follower.velocity.any()
+
+
+def test_noisy_near_duplicate_recordings_do_not_hold_the_follower(peg):
+    """Nine copies of each ring with 0.1 mm of noise: the replayed ring is followed, not held.
+
+    In a copy's noisy dwell the samples are runs of slightly different poses; a track could stay on the
+    one the leader matches best, at the dwell's start, paying only (rate dt)^2 behind its prediction
+    each update. That stalled copy tied the one followed, at a stale time whose follower target is
+    tens of millimetres away, and the follower held: 71 mm p95, 31 % of the ticks held on ring-2.
+    A blind track's lag behind where the tempo would have taken it now costs as a whole.
+    """
+    demos, _ = peg
+    rng = np.random.default_rng(0)
+    copies = []
+    for d in demos:
+        for c in range(10):
+            arms = {}
+            for name, arm in d.arms.items():
+                pose = arm.pose.copy()
+                if c:
+                    pose[:, :3] += rng.normal(0.0, 1e-4, pose[:, :3].shape)
+                arms[name] = ArmTrajectory(pose, {k: v.copy() for k, v in arm.scalars.items()})
+            copies.append(Demonstration(f"{d.label}-{c}", d.t.copy(), arms))
+    copies = DemonstrationSet(copies, demos.task)
+    model = fit(copies)
+    j = copies.labels.index(f"{demos[1].label}-0")
+    e = simulate_operator(copies, j, OperatorProfile(), rate=500.0, seed=1)
+    run = model.follower().run(e.t, e.states)
+    held = np.mean(run.status == FOLLOWER_STATUS.index("holding-ambiguous"))
+    m = score_run(copies, e, run)
+    assert held < 0.01, held
+    assert m["position_error_mm"]["p95"] < 12.0, m["position_error_mm"]

@@ -307,7 +307,10 @@ def _track_inputs(rng, db, runs, settings):
     rate = float(rng.uniform(0.0, 2.0))
     dt = float(rng.choice([PERIOD, rng.uniform(0.0, 0.25)]))
     limit = np.where(rng.random(n_demos) < 0.3, np.inf, rng.uniform(-0.1, 1.1, n_demos) * durations)
-    tracks = (t_track, t_blind, t_late, prev_run, v_track, rate, dt, limit)
+    # where the tempo would have taken a blind track, and the cost of its lag behind that so far
+    t_expect = t_track + rng.uniform(-0.5, 2.0, n_demos)
+    lag_cost = rng.uniform(0.0, 6.0, n_demos) * (t_blind > 0)
+    tracks = (t_track, t_blind, t_late, t_expect, lag_cost, prev_run, v_track, rate, dt, limit)
     s = settings
     params = (
         PERIOD, s.forward_spread, s.backward_spread, s.tempo_uncertainty, -s.switch_cost, s.match_tolerance,
@@ -318,7 +321,7 @@ def _track_inputs(rng, db, runs, settings):
 
 
 #: The kernel's outputs, in order.
-OUTPUTS = ("t", "blind", "late", "v", "near", "run", "jumped", "time", "var", "summary")
+OUTPUTS = ("t", "blind", "late", "expect", "lag", "v", "near", "run", "jumped", "time", "var", "summary")
 
 
 def _outputs(n_demos):
