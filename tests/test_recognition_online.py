@@ -357,6 +357,31 @@ def test_track_kernel_matches_the_numpy_reference(seed, n_demos, n_arms):
                 assert np.array_equal(a, b), (name, a, b)
 
 
+def test_a_stalled_tracks_lag_costs_at_most_half_the_switch_cost():
+    # a stall alone (the operator holding still past one demonstration's dwell and not another's)
+    # must never change the recognized demonstration: its cost is capped below the switch cost
+    states, demo, elapsed = random_samples(7, m=120, n_demos=3, n_arms=1, dwell=True)
+    db = build_database(states, demo, elapsed, DatabaseSettings(spread_threshold=3e-3, min_node_size=2))
+    s = RecognitionSettings()
+    runs = leader_runs(db, s.match_tolerance / 4.0)
+    args = (runs["node_start"], runs["node_stop"], runs["state"], runs["demo"], runs["lo"], runs["hi"], runs["speed"],
+            runs["next"], runs["prev"])  # fmt: skip
+    geometry = (db.n_arms, db.position_weight, db.orientation_weight, s.distance_weight)
+    rng = np.random.default_rng(1)
+    capped = 0
+    for _ in range(20):
+        kept, scores, y, tracks, params, current = _track_inputs(rng, db, runs, s)
+        t_track, t_blind, t_late, t_expect, lag_cost, *rest = tracks
+        t_blind = np.full(db.n_demos, 5.0)  # blind for 5 s, the tempo's time 100 s on: a full stop
+        tracks = (t_track, t_blind, t_late, t_track + 100.0, np.zeros(db.n_demos), *rest)
+        out = _outputs(db.n_demos)
+        _track_reference(kept, scores, *args, y, *geometry, *tracks, *params, current, *out)
+        lag = out[OUTPUTS.index("lag")]
+        assert (lag <= 0.5 * s.switch_cost + 1e-12).all(), lag
+        capped += int(np.sum(lag == 0.5 * s.switch_cost))
+    assert capped > 0
+
+
 # --------------------------------------------------------------------------------------
 # runs of the last level
 

@@ -1314,14 +1314,19 @@ def _track_reference(
     behind = np.maximum(pred - at, 0.0)
     grown2 = (growth * t_blind[demo]) ** 2
     cont = v_track[demo] - 0.5 * ahead**2 / (sigma_f**2 + grown2) - 0.5 * behind**2 / (sigma_b**2 + grown2)
-    # where the pose cannot time the leader, the lag behind where the tempo would have taken the track
-    # since it last timed the leader costs as a lag of one update does (the cost above, which a stall
-    # repeated every update would pay only (rate dt)^2 of): charged as it changes, so it is the cost of
-    # the lag so far, and a track that catches up is not charged for it
+    # where the pose cannot time the leader, a lag of more than forward_spread behind where the tempo would
+    # have taken the track since it last timed the leader costs as a whole (the cost above, which a stall
+    # repeated every update pays only (rate dt)^2 of): charged as it changes, so it is the cost of the
+    # lag so far, given back as the track catches up. Within forward_spread it is free: demonstrations of
+    # one movement differ in timing by that much, and a track held to the tempo's time there would part
+    # from its pose's best match (measured: one of eight replays held on a tie, 40 mm off)
     blind = t_blind[demo] > 0.0
     expect = np.where(blind, (t_expect + rate * dt)[demo], t_track[demo])
-    lag = np.maximum(expect - at, 0.0)
-    lag_new = np.where(blind, 0.5 * lag**2 / (sigma_b**2 + (growth * (t_blind[demo] + dt)) ** 2), 0.0)
+    lag = np.maximum(expect - at - sigma_f, 0.0)
+    lag_new = np.where(blind, 0.5 * lag**2 / sigma_b**2, 0.0)
+    # at most half the switch cost: a stall alone (an operator holding still past one demonstration's
+    # dwell and not another's) never changes the recognized demonstration
+    lag_new = np.minimum(lag_new, -0.5 * jump)
     cont = cont - np.where(blind, lag_new - lag_cost[demo], 0.0)
     # no track lands beyond reentry_limit (per demo) by a re-entry, nor by a continuation of a track other
     # than the recognized one (a lost track's widened spread makes its continuation a re-entry in all but
@@ -1412,10 +1417,12 @@ def _track_kernel(
     ``reentry_limit[d]`` (seconds into ``d``). The track moves to the run's time nearest the prediction.
     While the track is where the pose cannot time the leader, ``t_expect[d]`` is the time the
     operator's rate would have taken it to since it last could, and ``lag_cost[d]`` the Gaussian
-    cost (``sigma_b`` widened as above) of its lag behind that time so far: a continuation pays the
-    change of that cost, so a track that stalls in a dwell pays for its whole lag (one that creeps
-    behind by ``rate dt`` an update would pay almost nothing in the prediction's cost alone) and one
-    that catches up gets it back. Both restart at the track's time where it times the leader again.
+    cost (``sigma_b``) of its lag beyond ``sigma_f`` behind that time so far, at most half the switch
+    cost (``-jump / 2``: a stall alone never changes the recognized demonstration): a continuation
+    pays the change of that cost, so a track that stalls in a dwell pays for its whole lag (one that
+    creeps behind by ``rate dt`` an update would pay almost nothing in the prediction's cost alone)
+    and one that catches up gets it back. Both restart at the track's time where it times the
+    leader again.
 
     Independently of that prior, ``out_time`` and ``out_var`` are what the
     leader's pose alone says about the time, for the tempo filter: the time of
@@ -1493,9 +1500,9 @@ def _track_kernel(
             expect = t_track[d]
             if t_blind[d] > 0.0:
                 expect = t_expect[d] + rate * dt
-                lag = expect - at if expect > at else 0.0
-                wide = growth * (t_blind[d] + dt)
-                lag_new = 0.5 * lag * lag / (sigma_b * sigma_b + wide * wide)
+                lag = expect - at - sigma_f  # free within forward_spread, as ahead
+                lag = lag if lag > 0.0 else 0.0
+                lag_new = min(0.5 * lag * lag / (sigma_b * sigma_b), -0.5 * jump)
                 cont -= lag_new - lag_cost[d]
             allowed = run_lo[r] <= reentry_limit[d]
             if not allowed and d != current:
