@@ -331,17 +331,23 @@ def _outputs(n_demos):
     return out
 
 
-@pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed: the compiled track kernel does not exist")
-@settings(max_examples=40)
-@given(seed=st.integers(0, 2**32 - 1), n_demos=st.integers(1, 4), n_arms=st.integers(1, 2))
-def test_track_kernel_matches_the_numpy_reference(seed, n_demos, n_arms):
-    states, demo, elapsed = random_samples(seed % 1000, m=120, n_demos=n_demos, n_arms=n_arms, dwell=seed % 2 == 0)
+def _track_setup(seed, n_demos, n_arms, dwell):
+    """A small database, its runs, and the track update's fixed arguments: ``db, settings, runs, args, geometry``."""
+    states, demo, elapsed = random_samples(seed, m=120, n_demos=n_demos, n_arms=n_arms, dwell=dwell)
     db = build_database(states, demo, elapsed, DatabaseSettings(spread_threshold=3e-3, min_node_size=2))
     s = RecognitionSettings()
     runs = leader_runs(db, s.match_tolerance / 4.0)
     args = (runs["node_start"], runs["node_stop"], runs["state"], runs["demo"], runs["lo"], runs["hi"], runs["speed"],
             runs["next"], runs["prev"])  # fmt: skip
     geometry = (db.n_arms, db.position_weight, db.orientation_weight, s.distance_weight)
+    return db, s, runs, args, geometry
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed: the compiled track kernel does not exist")
+@settings(max_examples=40)
+@given(seed=st.integers(0, 2**32 - 1), n_demos=st.integers(1, 4), n_arms=st.integers(1, 2))
+def test_track_kernel_matches_the_numpy_reference(seed, n_demos, n_arms):
+    db, s, runs, args, geometry = _track_setup(seed % 1000, n_demos, n_arms, dwell=seed % 2 == 0)
     rng = np.random.default_rng(seed)
     for _ in range(5):
         kept, scores, y, tracks, params, current = _track_inputs(rng, db, runs, s)
@@ -360,13 +366,7 @@ def test_track_kernel_matches_the_numpy_reference(seed, n_demos, n_arms):
 def test_a_stalled_tracks_lag_costs_at_most_half_the_switch_cost():
     # a stall alone (the operator holding still past one demonstration's dwell and not another's)
     # must never change the recognized demonstration: its cost is capped below the switch cost
-    states, demo, elapsed = random_samples(7, m=120, n_demos=3, n_arms=1, dwell=True)
-    db = build_database(states, demo, elapsed, DatabaseSettings(spread_threshold=3e-3, min_node_size=2))
-    s = RecognitionSettings()
-    runs = leader_runs(db, s.match_tolerance / 4.0)
-    args = (runs["node_start"], runs["node_stop"], runs["state"], runs["demo"], runs["lo"], runs["hi"], runs["speed"],
-            runs["next"], runs["prev"])  # fmt: skip
-    geometry = (db.n_arms, db.position_weight, db.orientation_weight, s.distance_weight)
+    db, s, runs, args, geometry = _track_setup(7, n_demos=3, n_arms=1, dwell=True)
     rng = np.random.default_rng(1)
     capped = 0
     for _ in range(20):
