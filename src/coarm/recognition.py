@@ -109,7 +109,8 @@ class RecognitionSettings(SettingsBase):
     backend: str = setting("auto", "kernel of the hierarchical search", choices=BACKENDS)
     # -- memory across windows (the online Recognizer) --
     forward_spread: float = setting(
-        0.2, "a track may run this far ahead of its predicted time at little cost", unit="demo s", low=0.0,
+        0.2, "a track may run this far ahead of its predicted time at little cost (and, where the pose cannot "
+        "time the leader, lag this far behind where the tempo would have taken it)", unit="demo s", low=0.0,
         low_open=True,
     )  # fmt: skip
     backward_spread: float = setting(
