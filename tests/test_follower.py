@@ -1525,50 +1525,13 @@ def test_a_gap_during_a_convergence_leaves_it_at_rest():
     assert not follower.velocity.any()
 
 
-def _copies(demos, n_copies, noise, seed=0):
-    """Each demonstration ``n_copies`` times; the copies after the first with N(0, noise) on every position."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for d in demos:
-        for c in range(n_copies):
-            arms = {}
-            for name, arm in d.arms.items():
-                pose = arm.pose.copy()
-                if c:
-                    pose[:, :3] += rng.normal(0.0, noise, pose[:, :3].shape)
-                arms[name] = ArmTrajectory(pose, {k: v.copy() for k, v in arm.scalars.items()})
-            out.append(Demonstration(f"{d.label}-{c}", d.t.copy(), arms))
-    return DemonstrationSet(out, demos.task)
-
-
-def test_noisy_near_duplicate_recordings_hold_the_follower_less(peg):
-    """Nine copies of each ring with 0.1 mm of noise: a stalled copy no longer ties the one followed for long.
-
-    In a copy's noisy dwell the samples are runs of slightly different poses; a track could stay on the
-    one the leader matches best, at the dwell's start, paying only (rate dt)^2 behind its prediction
-    each update. That stalled copy tied the one followed, at a stale time whose follower target is
-    tens of millimetres away, and the follower held: 71 mm p95, 31.5 % of the ticks held on ring-2.
-    A blind track's lag beyond forward_spread behind where the tempo would have taken it now costs as a
-    whole: 31 mm, 6.9 % (a copy lagging within forward_spread still ties: see the README).
-    """
-    demos, _ = peg
-    copies = _copies(demos, 10, 1e-4)
-    model = fit(copies)
-    j = copies.labels.index(f"{demos[1].label}-0")
-    e = simulate_operator(copies, j, OperatorProfile(), rate=500.0, seed=1)
-    run = model.follower().run(e.t, e.states)
-    held = np.mean(run.status == FOLLOWER_STATUS.index("holding-ambiguous"))
-    m = score_run(copies, e, run)
-    assert held < 0.12, held
-    assert m["position_error_mm"]["p95"] < 45.0, m["position_error_mm"]
-
-
 def test_recordings_of_one_movement_with_their_own_timing_are_followed():
     """Two recordings of each ring (peg transfers of two seeds): every in-sample replay is followed.
 
-    Holding a blind track to the tempo's time however little it lagged parted one of the eight tracks
-    from its pose's best match, its tie's follower target moved 5 mm away and the follower held (ring-4
-    of seed 0: 40 mm off): a lag within forward_spread is free.
+    Recordings of one movement differ in timing. A recognizer that held a track where the pose cannot
+    time the leader to the tempo's time (a cost on a stalled track's lag, measured and not adopted)
+    parted one of the eight tracks from its pose's best match; its tie's follower target moved 5 mm
+    away and the follower held (ring-4 of seed 0: 40 mm off).
     """
     demos = DemonstrationSet(
         [Demonstration(f"{d.label}-s{seed}", d.t, dict(d.arms)) for seed in (0, 1) for d in peg_transfer(seed=seed)],
@@ -1581,3 +1544,25 @@ def test_recordings_of_one_movement_with_their_own_timing_are_followed():
         m = score_run(demos, e, run)
         assert m["position_error_mm"]["max"] < 5.0, (demos.labels[j], m["position_error_mm"])
         assert not np.any(run.status == FOLLOWER_STATUS.index("holding-ambiguous")), demos.labels[j]
+
+
+def test_a_pause_just_before_a_dwell_does_not_run_the_follower_into_it(peg):
+    """An operator pausing 3 s at the slow end of a reach, within a millimetre of the dwell's pose.
+
+    There the leader moves too slowly to time the operator, so the tempo carries the last motion's; a
+    recognizer that charged a track for lagging behind that tempo (measured and not adopted) pushed it
+    into the dwell while the operator stood still: 0.05 of the task ahead at 0.4x, 35 mm p95.
+    """
+    from coarm.scenarios import leader_speed
+
+    demos, model = peg
+    d = demos[1]
+    v = leader_speed(d, demos.task.leaders)
+    start = d.t[np.argmax((d.t > 7.5) & (v < 0.005))]  # the handover dwell
+    at = start - 0.05
+    while v[np.searchsorted(d.t, at)] < 0.006:  # where the leader still moves, so that a pause is one
+        at -= 0.01
+    e = simulate_operator(demos, 1, OperatorProfile(speed=0.4, pauses=((at / d.t[-1], 3.0),)), rate=500.0, seed=1)
+    m = score_run(demos, e, model.follower().run(e.t, e.states))
+    assert m["overtake_max"] <= 0.02, m["overtake_max"]
+    assert m["position_error_mm"]["p95"] < 5.0, m["position_error_mm"]

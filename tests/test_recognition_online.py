@@ -307,10 +307,7 @@ def _track_inputs(rng, db, runs, settings):
     rate = float(rng.uniform(0.0, 2.0))
     dt = float(rng.choice([PERIOD, rng.uniform(0.0, 0.25)]))
     limit = np.where(rng.random(n_demos) < 0.3, np.inf, rng.uniform(-0.1, 1.1, n_demos) * durations)
-    # where the tempo would have taken a blind track, and the cost of its lag behind that so far
-    t_expect = t_track + rng.uniform(-0.5, 2.0, n_demos)
-    lag_cost = rng.uniform(0.0, 6.0, n_demos) * (t_blind > 0)
-    tracks = (t_track, t_blind, t_late, t_expect, lag_cost, prev_run, v_track, rate, dt, limit)
+    tracks = (t_track, t_blind, t_late, prev_run, v_track, rate, dt, limit)
     s = settings
     params = (
         PERIOD, s.forward_spread, s.backward_spread, s.tempo_uncertainty, -s.switch_cost, s.match_tolerance,
@@ -321,7 +318,7 @@ def _track_inputs(rng, db, runs, settings):
 
 
 #: The kernel's outputs, in order.
-OUTPUTS = ("t", "blind", "late", "expect", "lag", "v", "near", "run", "jumped", "time", "var", "summary")
+OUTPUTS = ("t", "blind", "late", "v", "near", "run", "jumped", "time", "var", "summary")
 
 
 def _outputs(n_demos):
@@ -331,23 +328,17 @@ def _outputs(n_demos):
     return out
 
 
-def _track_setup(seed, n_demos, n_arms, dwell):
-    """A small database, its runs, and the track update's fixed arguments: ``db, settings, runs, args, geometry``."""
-    states, demo, elapsed = random_samples(seed, m=120, n_demos=n_demos, n_arms=n_arms, dwell=dwell)
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed: the compiled track kernel does not exist")
+@settings(max_examples=40)
+@given(seed=st.integers(0, 2**32 - 1), n_demos=st.integers(1, 4), n_arms=st.integers(1, 2))
+def test_track_kernel_matches_the_numpy_reference(seed, n_demos, n_arms):
+    states, demo, elapsed = random_samples(seed % 1000, m=120, n_demos=n_demos, n_arms=n_arms, dwell=seed % 2 == 0)
     db = build_database(states, demo, elapsed, DatabaseSettings(spread_threshold=3e-3, min_node_size=2))
     s = RecognitionSettings()
     runs = leader_runs(db, s.match_tolerance / 4.0)
     args = (runs["node_start"], runs["node_stop"], runs["state"], runs["demo"], runs["lo"], runs["hi"], runs["speed"],
             runs["next"], runs["prev"])  # fmt: skip
     geometry = (db.n_arms, db.position_weight, db.orientation_weight, s.distance_weight)
-    return db, s, runs, args, geometry
-
-
-@pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed: the compiled track kernel does not exist")
-@settings(max_examples=40)
-@given(seed=st.integers(0, 2**32 - 1), n_demos=st.integers(1, 4), n_arms=st.integers(1, 2))
-def test_track_kernel_matches_the_numpy_reference(seed, n_demos, n_arms):
-    db, s, runs, args, geometry = _track_setup(seed % 1000, n_demos, n_arms, dwell=seed % 2 == 0)
     rng = np.random.default_rng(seed)
     for _ in range(5):
         kept, scores, y, tracks, params, current = _track_inputs(rng, db, runs, s)
@@ -361,25 +352,6 @@ def test_track_kernel_matches_the_numpy_reference(seed, n_demos, n_arms):
                 assert np.array_equal(np.isinf(a), np.isinf(b)), name
             else:
                 assert np.array_equal(a, b), (name, a, b)
-
-
-def test_a_stalled_tracks_lag_costs_at_most_half_the_switch_cost():
-    # a stall alone (the operator holding still past one demonstration's dwell and not another's)
-    # must never change the recognized demonstration: its cost is capped below the switch cost
-    db, s, runs, args, geometry = _track_setup(7, n_demos=3, n_arms=1, dwell=True)
-    rng = np.random.default_rng(1)
-    capped = 0
-    for _ in range(20):
-        kept, scores, y, tracks, params, current = _track_inputs(rng, db, runs, s)
-        t_track, t_blind, t_late, t_expect, lag_cost, *rest = tracks
-        t_blind = np.full(db.n_demos, 5.0)  # blind for 5 s, the tempo's time 100 s on: a full stop
-        tracks = (t_track, t_blind, t_late, t_track + 100.0, np.zeros(db.n_demos), *rest)
-        out = _outputs(db.n_demos)
-        _track_reference(kept, scores, *args, y, *geometry, *tracks, *params, current, *out)
-        lag = out[OUTPUTS.index("lag")]
-        assert (lag <= 0.5 * s.switch_cost + 1e-12).all(), lag
-        capped += int(np.sum(lag == 0.5 * s.switch_cost))
-    assert capped > 0
 
 
 # --------------------------------------------------------------------------------------

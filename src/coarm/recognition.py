@@ -109,8 +109,7 @@ class RecognitionSettings(SettingsBase):
     backend: str = setting("auto", "kernel of the hierarchical search", choices=BACKENDS)
     # -- memory across windows (the online Recognizer) --
     forward_spread: float = setting(
-        0.2, "a track may run this far ahead of its predicted time at little cost (and, where the pose cannot "
-        "time the leader, lag this far behind where the tempo would have taken it)", unit="demo s", low=0.0,
+        0.2, "a track may run this far ahead of its predicted time at little cost", unit="demo s", low=0.0,
         low_open=True,
     )  # fmt: skip
     backward_spread: float = setting(
@@ -1259,9 +1258,9 @@ def _along_path(r, dist, run_next, run_prev, run_state, run_lo, run_hi, y, n_arm
 
 def _track_reference(
     kept, kept_scores, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed, run_next, run_prev,
-    y, n_arms, wp, wq, kd, t_track, t_blind, t_late, t_expect, lag_cost, prev_run, v_track, rate, dt, reentry_limit,
-    period, sigma_f, sigma_b, growth, jump, tolerance, horizon, min_speed, current,
-    out_t, out_blind, out_late, out_expect, out_lag, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
+    y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, reentry_limit, period, sigma_f,
+    sigma_b, growth, jump, tolerance, horizon, min_speed, current,
+    out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
 ):  # fmt: skip
     """One update of the per-demonstration tracks (NumPy reference of :func:`_track_kernel`)."""
     if len(kept):
@@ -1315,20 +1314,6 @@ def _track_reference(
     behind = np.maximum(pred - at, 0.0)
     grown2 = (growth * t_blind[demo]) ** 2
     cont = v_track[demo] - 0.5 * ahead**2 / (sigma_f**2 + grown2) - 0.5 * behind**2 / (sigma_b**2 + grown2)
-    # where the pose cannot time the leader, a lag of more than forward_spread behind where the tempo would
-    # have taken the track since it last timed the leader costs as a whole (the cost above, which a stall
-    # repeated every update pays only (rate dt)^2 of): charged as it changes, so it is the cost of the
-    # lag so far, given back as the track catches up. Within forward_spread it is free: demonstrations of
-    # one movement differ in timing by that much, and a track held to the tempo's time there would part
-    # from its pose's best match (measured: one of eight replays held on a tie, 40 mm off)
-    blind = t_blind[demo] > 0.0
-    expect = np.where(blind, (t_expect + rate * dt)[demo], t_track[demo])
-    lag = np.maximum(expect - at - sigma_f, 0.0)
-    lag_new = np.where(blind, 0.5 * lag**2 / sigma_b**2, 0.0)
-    # at most half the switch cost: a stall alone (an operator holding still past one demonstration's
-    # dwell and not another's) never changes the recognized demonstration
-    lag_new = np.minimum(lag_new, -0.5 * jump)
-    cont = cont - np.where(blind, lag_new - lag_cost[demo], 0.0)
     # no track lands beyond reentry_limit (per demo) by a re-entry, nor by a continuation of a track other
     # than the recognized one (a lost track's widened spread makes its continuation a re-entry in all but
     # name): evidence alone, however much of it gathers while the leader holds still a few millimetres
@@ -1351,8 +1336,6 @@ def _track_reference(
     out_jumped[:] = False
     out_blind[:] = t_blind + dt
     out_late[:] = t_late
-    out_expect[:] = t_expect
-    out_lag[:] = lag_cost
     for k in order[first]:
         d = demo[k]
         r = idx[k]
@@ -1362,13 +1345,8 @@ def _track_reference(
         out_t[d] = lo[k] if out_jumped[d] else at[k]
         dwell = run_hi[r] - run_lo[r] > 2.0 * period
         out_late[d] = run_hi[r] if dwell else out_t[d]
-        informative = run_speed[r] >= min_speed and not dwell
-        if informative:
+        if run_speed[r] >= min_speed and not dwell:
             out_blind[d] = 0.0
-        if informative or out_jumped[d] or t_blind[d] <= 0.0:  # the lag is counted from here
-            out_expect[d], out_lag[d] = out_t[d], 0.0
-        else:
-            out_expect[d], out_lag[d] = expect[k], lag_new[k]
     top = float(np.max(out_v))
     if np.isfinite(top):
         out_v -= top
@@ -1400,9 +1378,9 @@ _PATH_TIME = jit(_path_time)
 
 def _track_kernel(
     kept, kept_scores, n_kept, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed, run_next,
-    run_prev, y, n_arms, wp, wq, kd, t_track, t_blind, t_late, t_expect, lag_cost, prev_run, v_track, rate, dt,
-    reentry_limit, period, sigma_f, sigma_b, growth, jump, tolerance, horizon, min_speed, current,
-    out_t, out_blind, out_late, out_expect, out_lag, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
+    run_prev, y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, reentry_limit, period,
+    sigma_f, sigma_b, growth, jump, tolerance, horizon, min_speed, current,
+    out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
     w_all, w_moving, select, run_dist,
 ):  # fmt: skip
     """One update of the per-demonstration tracks, as loops (compiled with numba).
@@ -1416,14 +1394,6 @@ def _track_kernel(
     the track has spent where the pose cannot time it, ``t_blind``), or
     re-enters from the best track at the cost ``jump``, at a run starting no later than
     ``reentry_limit[d]`` (seconds into ``d``). The track moves to the run's time nearest the prediction.
-    While the track is where the pose cannot time the leader, ``t_expect[d]`` is the time the
-    operator's rate would have taken it to since it last could, and ``lag_cost[d]`` the Gaussian
-    cost (``sigma_b``) of its lag beyond ``sigma_f`` behind that time so far, at most half the switch
-    cost (``-jump / 2``: a stall alone never changes the recognized demonstration): a continuation
-    pays the change of that cost, so a track that stalls in a dwell pays for its whole lag (one that
-    creeps behind by ``rate dt`` an update would pay almost nothing in the prediction's cost alone)
-    and one that catches up gets it back. Both restart at the track's time where it times the
-    leader again.
 
     Independently of that prior, ``out_time`` and ``out_var`` are what the
     leader's pose alone says about the time, for the tempo filter: the time of
@@ -1496,15 +1466,6 @@ def _track_kernel(
                 - 0.5 * ahead * ahead / (sigma_f * sigma_f + grown2)
                 - 0.5 * behind * behind / (sigma_b * sigma_b + grown2)
             )
-            # where the pose cannot time the leader: the lag behind the tempo's time, charged as it changes
-            lag_new = 0.0
-            expect = t_track[d]
-            if t_blind[d] > 0.0:
-                expect = t_expect[d] + rate * dt
-                lag = expect - at - sigma_f  # free within forward_spread, as ahead
-                lag = lag if lag > 0.0 else 0.0
-                lag_new = min(0.5 * lag * lag / (sigma_b * sigma_b), -0.5 * jump)
-                cont -= lag_new - lag_cost[d]
             allowed = run_lo[r] <= reentry_limit[d]
             if not allowed and d != current:
                 cont = -np.inf
@@ -1519,8 +1480,6 @@ def _track_kernel(
                 out_jumped[d] = entry > cont
                 out_t[d] = run_lo[r] if entry > cont else at
                 out_late[d] = run_hi[r] if run_hi[r] - run_lo[r] > 2.0 * period else out_t[d]
-                out_expect[d] = expect
-                out_lag[d] = lag_new
     top = -np.inf
     for d in range(n_demos):
         c = out_run[d]
@@ -1528,11 +1487,6 @@ def _track_kernel(
         out_blind[d] = 0.0 if informative else t_blind[d] + dt
         if c < 0:
             out_late[d] = t_late[d]
-            out_expect[d] = t_expect[d]
-            out_lag[d] = lag_cost[d]
-        elif informative or out_jumped[d] or t_blind[d] <= 0.0:  # the lag is counted from here
-            out_expect[d] = out_t[d]
-            out_lag[d] = 0.0
         r = int(w_moving[d])
         if r >= 0:
             r = _ALONG_PATH(r, w_all[d], run_next, run_prev, run_state, run_lo, run_hi, y, n_arms, wp, wq,
@@ -1821,10 +1775,6 @@ class Recognizer:
         self._t_new = np.zeros(n)
         self._blind_new = np.zeros(n)
         self._late_new = np.zeros(n)
-        # the time each track would be at, at the tempo, since it last timed the leader, and the cost of its
-        # lag behind it so far
-        self._expect, self._expect_new = np.zeros(n), np.zeros(n)
-        self._lag, self._lag_new = np.zeros(n), np.zeros(n)
         self._v_new = np.zeros(n)
         self._near = np.zeros(n)
         self._limit = np.zeros(n)
@@ -1886,8 +1836,6 @@ class Recognizer:
         self._t[:] = 0.0
         self._blind[:] = 0.0
         self._late[:] = 0.0
-        self._expect[:] = 0.0
-        self._lag[:] = 0.0
         self._run[:] = -1
         self._v[:] = 0.0
         self._rate = self.settings.initial_rate
@@ -1954,14 +1902,11 @@ class Recognizer:
         res = self.search._search(window)  # the window is ours: finite, of the right shape
         y = window[-1]
         outputs = (
-            self._t_new, self._blind_new, self._late_new, self._expect_new, self._lag_new, self._v_new, self._near,
-            self._run_new, self._jumped,
+            self._t_new, self._blind_new, self._late_new, self._v_new, self._near, self._run_new, self._jumped,
             self._time, self._var, self._summary,
         )  # fmt: skip
         self._reentry_limit(dt, elapsed)
-        tracks = (
-            self._t, self._blind, self._late, self._expect, self._lag, self._run, self._v, self._rate, dt, self._limit
-        )  # fmt: skip
+        tracks = (self._t, self._blind, self._late, self._run, self._v, self._rate, dt, self._limit)
         if self.backend == "numba":
             _TRACK_KERNEL(
                 res.kept, res.kept_scores, len(res.kept), *self._args, y, *self._geometry, *tracks, *self._params,
@@ -1989,8 +1934,6 @@ class Recognizer:
         self._t, self._t_new = self._t_new, self._t
         self._blind, self._blind_new = self._blind_new, self._blind
         self._late, self._late_new = self._late_new, self._late
-        self._expect, self._expect_new = self._expect_new, self._expect
-        self._lag, self._lag_new = self._lag_new, self._lag
         self._run, self._run_new = self._run_new, self._run
         self._v, self._v_new = self._v_new, self._v
         best, runner = int(self._summary[0]), int(self._summary[1])
