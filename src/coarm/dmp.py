@@ -1555,10 +1555,6 @@ class DMPIntegrator:
             np.divide(st[d + 3 * a : 2 * d], tau, out=scalar_out)
         return out
 
-    def path_speed(self):
-        """``(linear, angular)``: the first two of :meth:`path_speeds`."""
-        return self.path_speeds()[:2]
-
     def path_speeds(self, inverse_limits=()):
         """Fastest linear and angular speed over the arms if replayed at rate 1 (``nu = 1``), and the
         scalar channels' rates at rate 1 against their limits.

@@ -1097,8 +1097,7 @@ def _sample_speed(database, state):
     # a sample's speed: the mean of the steps on either side within its demonstration
     ends = np.concatenate([[True], ~same, [True]])
     both = (~ends[:-1]).astype(float) + (~ends[1:]).astype(float)
-    speed_original = (step[:-1] + step[1:]) / np.maximum(both, 1.0)
-    return speed_original
+    return (step[:-1] + step[1:]) / np.maximum(both, 1.0)
 
 
 def _run_starts_numpy(states, joinable, database, tolerance):
@@ -1777,7 +1776,7 @@ class Recognizer:
         self._late_new = np.zeros(n)
         self._v_new = np.zeros(n)
         self._near = np.zeros(n)
-        self._limit = np.zeros(n)
+        self._limit = np.full(n, math.inf)  # no bound unless reentry_lead is set (then filled per update)
         self._own = np.zeros(n)
         self._lost = np.zeros(n, np.bool_)
         self._run = np.full(n, -1, np.int64)
@@ -1881,7 +1880,9 @@ class Recognizer:
         track to be ahead of, and with ``reentry_lead`` 0 there is no bound: anywhere.
         """
         s = self.settings
-        if self.result.updates == 0 or s.reentry_lead == 0.0:
+        if s.reentry_lead == 0.0:
+            return  # no bound: the limit holds inf from construction
+        if self.result.updates == 0:
             self._limit.fill(math.inf)
             return
         j = self._demo
