@@ -37,6 +37,7 @@ from coarm.model import fit
 from coarm.scenarios import (
     OperatorProfile,
     endoscope_task,
+    leader_speed,
     moving_phase,
     peg_transfer,
     simulate_operator,
@@ -1553,8 +1554,6 @@ def test_a_pause_just_before_a_dwell_does_not_run_the_follower_into_it(peg):
     recognizer that charged a track for lagging behind that tempo (measured and not adopted) pushed it
     into the dwell while the operator stood still: 0.05 of the task ahead at 0.4x, 35 mm p95.
     """
-    from coarm.scenarios import leader_speed
-
     demos, model = peg
     d = demos[1]
     v = leader_speed(d, demos.task.leaders)
@@ -1566,3 +1565,23 @@ def test_a_pause_just_before_a_dwell_does_not_run_the_follower_into_it(peg):
     m = score_run(demos, e, model.follower().run(e.t, e.states))
     assert m["overtake_max"] <= 0.02, m["overtake_max"]
     assert m["position_error_mm"]["p95"] < 5.0, m["position_error_mm"]
+
+
+def test_a_pause_well_before_a_dwell_leaves_the_tempo_of_the_motion_after_it(peg):
+    """An operator pausing 3 s 0.4 s of the demonstration before the handover dwell, at 1x.
+
+    The 0.35 s of motion after the pause is all the tempo fit sees before the dwell stops the
+    measurements; with the pause's zeros in the 0.5 s fit the dwell was gone through at 0.37x
+    (60-64 mm p95 on both rings). The standstill leaves the fit once 0.1 s of motion follows it.
+    """
+    demos, model = peg
+    for j in (0, 1):
+        d = demos[j]
+        v = leader_speed(d, demos.task.leaders)
+        start = d.t[np.argmax((d.t > 7.5) & (v < 0.005))]  # the handover dwell
+        e = simulate_operator(
+            demos, j, OperatorProfile(speed=1.0, pauses=(((start - 0.4) / d.t[-1], 3.0),)), rate=500.0, seed=1
+        )
+        m = score_run(demos, e, model.follower().run(e.t, e.states))
+        assert m["overtake_max"] <= 0.02, (j, m["overtake_max"])
+        assert m["position_error_mm"]["p95"] < 10.0, (j, m["position_error_mm"])

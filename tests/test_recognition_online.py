@@ -266,6 +266,66 @@ def test_tempo_fits_at_most_its_span_of_motion(seed, size, n):
         assert tempo.rate == pytest.approx(want, rel=1e-6, abs=1e-6), (i, lo)
 
 
+def reference_standstill_rate(wall, demo, var, duration, size, span, standstill, resume, max_rate, start_rate):
+    """The rate after each measurement, from the fit's definition, brute force."""
+    rates, rate, still = [], start_rate, -1  # still: the last measurement at which the fit read a standstill
+    for i in range(len(wall)):
+        lo = max(0, i + 1 - size)
+        while i + 1 - lo > 8 and duration[lo : i + 1].sum() > span * (1 + 1e-12):
+            lo += 1
+        if i + 1 >= 8:
+            fitted = np.polyfit(wall[lo : i + 1], demo[lo : i + 1], 1, w=1.0 / np.sqrt(var[lo : i + 1]))[0]
+            if fitted < standstill:
+                still = i
+            first = still + 1  # the motion since the standstill
+            if first > lo and i + 1 - first >= 8 and duration[first : i + 1].sum() >= resume * (1 - 1e-12):
+                fitted = np.polyfit(wall[first : i + 1], demo[first : i + 1], 1, w=1.0 / np.sqrt(var[first : i + 1]))[0]
+            rate = min(max(fitted, 0.0), max_rate)
+        rates.append(rate)
+    return np.array(rates)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    size=st.integers(8, 40),
+    n=st.integers(1, 200),
+    standstill=st.sampled_from([0.0, 0.1, 0.5]),
+    resume=st.sampled_from([0.02, 0.1, 0.3]),
+)
+def test_tempo_leaves_a_standstill_out_as_its_definition_says(seed, size, n, standstill, resume):
+    # pauses and motion at random rates, a measurement per irregular update: the running sums, the
+    # ring and the periodic recomputation against the fit written out
+    rng = np.random.default_rng(seed)
+    duration = rng.uniform(2e-3, 0.03, n)
+    wall = 100.0 + np.cumsum(duration)
+    pace = np.repeat(rng.choice([0.0, 0.0, 0.3, 1.0, 2.0], n // 10 + 1), 10)[:n]
+    demo = 5.0 + np.cumsum(pace * duration) + rng.normal(0.0, 1e-3, n)
+    var = rng.uniform(1e-3, 1.0, n)
+    span = 0.3
+    tempo = TempoRegression(size, span, standstill, resume)
+    tempo.reset(0.7)
+    want = reference_standstill_rate(wall, demo, var, duration, size, span, standstill, resume, 4.0, 0.7)
+    for i in range(n):
+        tempo.update(wall[i], demo[i], var[i], 4.0, duration[i])
+        assert tempo.rate == pytest.approx(want[i], rel=1e-6, abs=1e-6), i
+
+
+def test_tempo_after_a_standstill_is_that_of_the_motion_since():
+    # 500 Hz: 1 s of motion at 1x, a 2 s pause, then 0.2 s at 1x: the 0.5 s fit still holds 0.3 s of
+    # the pause, the fit of the motion since does not
+    wall = np.arange(1600) * 0.002
+    demo = np.where(wall < 1.0, wall, np.where(wall < 3.0, 1.0, 1.0 + (wall - 3.0)))
+    rates = []
+    for standstill in (0.0, 0.1):
+        tempo = TempoRegression(250, 0.5, standstill, 0.1)
+        for w, d in zip(wall, demo):
+            tempo.update(w, d, 1e-4, 4.0, 0.002)
+        rates.append(tempo.rate)
+    assert rates[0] < 0.8
+    assert rates[1] == pytest.approx(1.0, rel=1e-9)
+
+
 def test_tempo_after_a_pause_at_a_low_rate_is_the_motion_s():
     # 10 Hz: 3 s of pause (demonstration time stands) then 1 s at 0.5x; a fit over a count of 62
     # measurements (0.5 s at the database's 125 Hz) would still see mostly the pause

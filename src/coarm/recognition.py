@@ -135,6 +135,14 @@ class RecognitionSettings(SettingsBase):
         0.5, "the operator's rate is fitted to this much of the latest informative motion", unit="s", low=0.0,
         low_open=True, high=60.0,
     )  # fmt: skip
+    tempo_standstill: float = setting(
+        0.1, "the operator stands still while the rate fitted over tempo_window is below this", unit="demo s/s",
+        low=0.0,
+    )  # fmt: skip
+    tempo_resume: float = setting(
+        0.1, "after a standstill the rate is fitted to the motion since, once there is this much of it", unit="s",
+        low=0.0, low_open=True,
+    )  # fmt: skip
     tempo_uncertainty: float = setting(
         0.3, "how wrong the operator's rate may be where the pose cannot time it (dwells)", unit="demo s/s",
         low=0.0,
@@ -1546,8 +1554,17 @@ class TempoRegression:
     stream, one update per tick, is fitted over the same time, not over ``size``
     of its ticks. A jump or switch starts afresh. Measurements come only where the
     leader's pose times the demonstration well, so in a dwell the slope from the
-    last motion carries through unchanged. Running sums make an update O(1);
-    they are recomputed exactly once per ``size`` updates so rounding cannot build up.
+    last motion carries through unchanged.
+
+    A standstill leaves the fit once the operator moves on: while the slope is
+    below ``standstill_rate`` the operator stands still, and once the
+    measurements made since the last such update cover ``resume`` seconds the
+    slope is fitted to them alone. Otherwise the pause would hold the rate
+    down for a whole ``span`` after it, and a dwell reached within that time
+    would be gone through at the rate of the pause.
+
+    Running sums make an update O(1); they are recomputed exactly once per
+    ``size`` updates so rounding cannot build up.
 
     Parameters
     ----------
@@ -1555,13 +1572,24 @@ class TempoRegression:
         Most measurements in the fit (at least 8 are needed for a slope).
     span : float, optional
         Most seconds of motion in the fit (default: no limit but ``size``).
+    standstill_rate : float, optional
+        Demonstration seconds per second below which the operator stands still
+        (default 0: never).
+    resume : float, optional
+        Seconds of measurements after a standstill that are fitted alone
+        (default: never).
     """
 
-    __slots__ = ("size", "span", "_x", "_y", "_w", "_d", "_n", "_head", "_sums", "_since", "_x0", "_covered", "rate")
+    __slots__ = (
+        "size", "span", "standstill_rate", "resume", "_x", "_y", "_w", "_d", "_n", "_head", "_fit", "_moving",
+        "_since", "_x0", "rate",
+    )  # fmt: skip
 
-    def __init__(self, size, span=math.inf):
+    def __init__(self, size, span=math.inf, standstill_rate=0.0, resume=math.inf):
         self.size = max(int(size), 8)
         self.span = float(span)
+        self.standstill_rate = float(standstill_rate)
+        self.resume = float(resume)
         self._x = np.zeros(self.size)
         self._y = np.zeros(self.size)
         self._w = np.zeros(self.size)
@@ -1578,9 +1606,11 @@ class TempoRegression:
         self._n = 0
         self._head = 0
         self._since = 0
-        self._sums = [0.0, 0.0, 0.0, 0.0, 0.0]  # w, w x, w y, w x x, w x y (x from _x0)
+        # running sums over the newest measurements: all those in the fit, and those made since the
+        # last standstill; each [w, w x, w y, w x x, w x y (x from _x0), count, seconds they stand for]
+        self._fit = [0.0] * 7
+        self._moving = [0.0] * 7
         self._x0 = None
-        self._covered = 0.0  # seconds of motion the measurements in the fit stand for
 
     def update(self, wall, demo, variance, max_rate, duration=0.0):
         """Add a measurement (seconds, demonstration seconds, s^2) and refit the slope in ``[0, max_rate]``.
@@ -1590,44 +1620,51 @@ class TempoRegression:
         if self._x0 is None:
             self._x0 = wall
         x, y, w = wall - self._x0, demo, 1.0 / variance
-        sums = self._sums
-        i = self._head
+        fit, moving = self._fit, self._moving
         if self._n == self.size:  # the oldest measurement leaves the fit
-            self._drop(i)
-            self._n -= 1
+            self._drop_oldest()
+        i = self._head
         self._x[i], self._y[i], self._w[i], self._d[i] = x, y, w, duration
-        sums[0] += w
-        sums[1] += w * x
-        sums[2] += w * y
-        sums[3] += w * x * x
-        sums[4] += w * x * y
-        self._covered += duration
+        for sums in (fit, moving):
+            sums[0] += w
+            sums[1] += w * x
+            sums[2] += w * y
+            sums[3] += w * x * x
+            sums[4] += w * x * y
+            sums[5] += 1.0
+            sums[6] += duration
         self._head = (i + 1) % self.size
         self._n += 1
-        while self._n > 8 and self._covered > self.span:  # more motion than the span: the oldest leave too
-            self._drop((self._head - self._n) % self.size)
-            self._n -= 1
+        while self._n > 8 and fit[6] > self.span:  # more motion than the span: the oldest leave too
+            self._drop_oldest()
+        rate = _slope(fit) if self._n >= 8 else None
+        if rate is not None and rate < self.standstill_rate:
+            moving[:] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # standing still: the motion starts after this
         self._since += 1
         if self._since >= self.size:
             self._resum()
-        if self._n < 8:
-            return
-        sw, sx, sy, sxx, sxy = sums
-        denominator = sw * sxx - sx * sx
-        if denominator <= 1e-12 * sw * sw:
-            return
-        self.rate = min(max((sw * sxy - sx * sy) / denominator, 0.0), max_rate)
+            moving = self._moving
+        if 8.0 <= moving[5] < self._n and moving[6] >= self.resume:
+            since_standstill = _slope(moving)
+            if since_standstill is not None:
+                rate = since_standstill
+        if rate is not None:
+            self.rate = min(max(rate, 0.0), max_rate)
 
-    def _drop(self, i):
-        """Take measurement ``i`` out of the running sums."""
-        sums = self._sums
-        ox, oy, ow = self._x[i], self._y[i], self._w[i]
-        sums[0] -= ow
-        sums[1] -= ow * ox
-        sums[2] -= ow * oy
-        sums[3] -= ow * ox * ox
-        sums[4] -= ow * ox * oy
-        self._covered -= self._d[i]
+    def _drop_oldest(self):
+        """Take the oldest measurement out of the fit (and of the motion since a standstill, if it is in it)."""
+        i = (self._head - self._n) % self.size
+        ox, oy, ow, od = self._x[i], self._y[i], self._w[i], self._d[i]
+        sums_list = (self._fit, self._moving) if self._moving[5] >= self._n else (self._fit,)
+        for sums in sums_list:
+            sums[0] -= ow
+            sums[1] -= ow * ox
+            sums[2] -= ow * oy
+            sums[3] -= ow * ox * ox
+            sums[4] -= ow * ox * oy
+            sums[5] -= 1.0
+            sums[6] -= od
+        self._n -= 1
 
     def _resum(self):
         n, size = self._n, self.size
@@ -1636,10 +1673,26 @@ class TempoRegression:
             keep = slice(lo, lo + n)
         else:  # the measurements wrap around the ring: both pieces, in storage order
             keep = np.r_[0 : lo + n - size, lo:size]
-        x, y, w = self._x[keep], self._y[keep], self._w[keep]
-        self._sums = [float(w.sum()), float(w @ x), float(w @ y), float(w @ (x * x)), float(w @ (x * y))]
-        self._covered = float(self._d[keep].sum())
+        x, y, w, d = self._x[keep], self._y[keep], self._w[keep], self._d[keep]
+        self._fit = _sums(x, y, w, d)
+        k = n - int(self._moving[5])  # the motion since the standstill is the newest measurements
+        self._moving = _sums(x[k:], y[k:], w[k:], d[k:])
         self._since = 0
+
+
+def _sums(x, y, w, d):
+    """``[w, w x, w y, w x x, w x y, count, duration]`` summed over measurements."""
+    return [float(w.sum()), float(w @ x), float(w @ y), float(w @ (x * x)), float(w @ (x * y)), float(len(x)),
+            float(d.sum())]  # fmt: skip
+
+
+def _slope(sums):
+    """The weighted least-squares slope from running sums, or None where the wall times do not spread."""
+    sw, sx, sy, sxx, sxy = sums[0], sums[1], sums[2], sums[3], sums[4]
+    denominator = sw * sxx - sx * sx
+    if denominator <= 1e-12 * sw * sw:
+        return None
+    return (sw * sxy - sx * sy) / denominator
 
 
 #: Recognizer states.
@@ -1793,7 +1846,9 @@ class Recognizer:
         self._scratch = (np.zeros(n), np.zeros(n), np.zeros(n), self._run_dist)
         self._run_speed = runs["speed"]
         self._run_lo, self._run_hi = runs["lo"], runs["hi"]
-        self._tempo = TempoRegression(max(int(round(s.tempo_window / self.period)), 8), s.tempo_window)
+        self._tempo = TempoRegression(
+            max(int(round(s.tempo_window / self.period)), 8), s.tempo_window, s.tempo_standstill, s.tempo_resume
+        )
         self._args = (
             runs["node_start"], runs["node_stop"], runs["state"], runs["demo"], runs["lo"], runs["hi"], runs["speed"],
             runs["next"], runs["prev"],
