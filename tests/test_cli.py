@@ -624,3 +624,25 @@ def test_yes_no_settings_show_their_defaults_as_yes_or_no(capsys):
         cli.main(["follow", "--help"])
     out = capsys.readouterr().out
     assert "(default yes)" in out and "(default True)" not in out
+
+
+def test_fit_says_it_resampled_a_fast_recording(tmp_path, capsys):
+    from coarm.demonstrations import Demonstration, DemonstrationSet
+    from coarm.io import write_demonstrations
+    from coarm.model import load
+    from test_bad_input import synthetic_set
+
+    demos = synthetic_set((60, 64))
+    fast = DemonstrationSet(
+        [Demonstration(d.label, d.t[0] + 0.1 * (d.t - d.t[0]), d.arms) for d in demos], demos.task
+    )  # 1 kHz
+    path = tmp_path / "demos.csv"
+    write_demonstrations(path, fast)
+    capsys.readouterr()
+    assert cli.main(["fit", str(path), "-o", str(tmp_path / "m.npz")]) == 0
+    err = capsys.readouterr().err
+    assert "coarm fit: resampled 2 of 2 demonstrations from 1000 Hz to 125 Hz (--max-sample-rate)" in err, err
+    assert cli.main(["fit", str(path), "-o", str(tmp_path / "k.npz"), "--max-sample-rate", "1000"]) == 0
+    assert "resampled 2 of 2" not in capsys.readouterr().err
+    assert load(tmp_path / "m.npz").sample_period == pytest.approx(0.008)
+    assert load(tmp_path / "k.npz").sample_period == pytest.approx(0.001)

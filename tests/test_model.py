@@ -502,6 +502,37 @@ def test_demonstrations_at_different_rates_are_refused_naming_the_file(tmp_path,
     assert not (tmp_path / "m.npz").exists()
 
 
+def test_demonstrations_recorded_faster_than_125hz_are_fitted_at_125hz():
+    """A robot's 1 kHz recording, as it comes: the database counts samples, so it is built at 125 Hz.
+
+    Fitted as recorded, the window spanned 3 ms and the intent-change replay ended 75.7 mm p95 off.
+    """
+    from coarm.evaluation import score_run
+    from coarm.scenarios import standard_executions
+
+    demos = peg_transfer(seed=0, rate=1000.0)
+    said = []
+    model = fit(demos, progress=said.append)
+    assert model.sample_period == pytest.approx(0.008)
+    assert said[0] == "resampled 4 of 4 demonstrations from 1000 Hz to 125 Hz (--max-sample-rate)", said
+    e = standard_executions(demos, seed=0)["intent-change"]
+    m = score_run(demos, e, model.follower().run(e.t, e.states))
+    assert m["position_error_mm"]["p95"] < 5.0, m["position_error_mm"]
+    # the rate is a setting: raised, the recording is fitted as it is
+    kept = fit(demos, Settings().replace(max_sample_rate=1000.0))
+    assert kept.sample_period == pytest.approx(0.001)
+
+
+def test_a_demonstration_too_short_once_resampled_is_refused_saying_so():
+    demos = synthetic_set((40, 44))
+    short = demos[1]
+    t = short.t[0] + 0.1 * (short.t - short.t[0])  # 44 samples 1 ms apart: 6 at 125 Hz
+    fast = DemonstrationSet([Demonstration("fast", t, short.arms)], demos.task)
+    assert fit(fast).sample_period == pytest.approx(0.008)
+    with pytest.raises(InputError, match=r"demo 'fast' has 6 samples at 125 Hz \(44 as recorded\); fitting needs at"):
+        fit(fast, Settings().replace(window=8))
+
+
 def test_fit_warnings_name_what_looks_wrong_and_nothing_else(tmp_path):
     from coarm.demonstrations import Demonstration
     from coarm.model import fit_warnings

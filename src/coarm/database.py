@@ -70,6 +70,14 @@ class DatabaseSettings(SettingsBase):
     into one node whatever the threshold; the follower's dwell handling deals
     with that (DESIGN §4.5). ``min_node_size`` 4 keeps leaves from being single
     noisy samples.
+
+    The recognition window, the transition graph and ``min_node_size`` count
+    samples, so they mean what they say at one sample rate: demonstrations
+    recorded faster than ``max_sample_rate`` (125 Hz, the paper's; a window of
+    3 samples spans 24 ms) are resampled to it before fitting. At 1 kHz a
+    window spanned 3 ms, consecutive samples nearly always shared a node, and
+    the built-in executions' follower ended 70-76 mm p95 off (wander, hard,
+    intent-change) where 125 Hz recordings of the same motion give 1-14 mm.
     """
 
     position_weight: float = setting(
@@ -91,6 +99,10 @@ class DatabaseSettings(SettingsBase):
     )
     seed: int = setting(0, "seed of the k-means++ start", low=0, high=2**63 - 1)
     lloyd_iterations: int = setting(25, "most Lloyd iterations per split", low=1, high=10000)
+    max_sample_rate: float = setting(
+        125.0, "demonstrations recorded faster are resampled to this rate before fitting", unit="Hz", low=0.0,
+        low_open=True, high=1.0 / 1e-4,
+    )  # fmt: skip
 
     def _check(self):
         if self.position_weight + self.orientation_weight <= 0.0:

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError, SettingsError
-from .geometry import MAX_POSITION, POSE_CHANNELS, POSE_SIZE, make_sign_continuous
+from .geometry import MAX_POSITION, POSE_CHANNELS, POSE_SIZE, make_sign_continuous, slerp
 
 #: Quaternions whose norm is within this of 1 are normalized; others are rejected.
 UNIT_TOLERANCE = 1e-3
@@ -545,3 +545,122 @@ class DemonstrationSet:
         demo_index = np.concatenate([np.full(d.n_samples, j, dtype=np.int64) for j, d in enumerate(self._demos)])
         elapsed = np.concatenate([d.elapsed for d in self._demos])
         return states, demo_index, elapsed
+
+
+def resample(t_src, values, t_dst, rotation=False):
+    """Resample a recorded channel at other instants.
+
+    Parameters
+    ----------
+    t_src : ndarray, shape (k,)
+        Recorded time stamps, strictly increasing (seconds, or integer nanoseconds).
+    values : ndarray, shape (k, d)
+        Recorded values; with ``rotation=True``, unit quaternions (d = 4).
+    t_dst : ndarray, shape (n,)
+        Instants to sample, within ``[t_src[0], t_src[-1]]``, same unit.
+    rotation : bool
+        Slerp between quaternions instead of interpolating linearly.
+
+    Returns
+    -------
+    ndarray, shape (n, d)
+        Values at ``t_dst``; a recorded sample is copied exactly where
+        ``t_dst`` hits its stamp.
+    """
+    t_src = np.asarray(t_src)
+    t_dst = np.asarray(t_dst)
+    values = np.asarray(values, dtype=float)
+    k = len(t_src)
+    hit = np.searchsorted(t_src, t_dst, side="left")
+    exact = (hit < k) & (t_src[np.minimum(hit, k - 1)] == t_dst)
+    out = values[np.minimum(hit, k - 1)].copy()
+    between = ~exact
+    if between.any():
+        i1 = np.clip(hit[between], 1, k - 1)
+        i0 = i1 - 1
+        # differences first: exact in integer nanoseconds before any rounding to float
+        frac = ((t_dst[between] - t_src[i0]) / (t_src[i1] - t_src[i0])).astype(float)
+        if rotation:
+            out[between] = slerp(values[i0], values[i1], frac)
+        else:
+            out[between] = values[i0] + frac[:, None] * (values[i1] - values[i0])
+    return out
+
+
+def resample_demonstration(demo, period):
+    """A demonstration sampled every ``period`` seconds, from its first sample to its last or just before.
+
+    Positions and scalar channels are interpolated linearly, orientations by
+    slerp (:func:`resample`), so a sample of the recording is kept exactly where
+    the new grid hits its stamp. Each new sample keeps the line of the recorded
+    sample at or before it, for error messages.
+
+    Parameters
+    ----------
+    demo : Demonstration
+        Validated (strictly increasing time stamps, sign-continuous quaternions).
+    period : float
+        Seconds between the new samples, > 0.
+
+    Returns
+    -------
+    Demonstration
+        ``floor(duration / period) + 1`` samples; the recording's last up to
+        ``period`` seconds (a rest, mostly) are left out unless the grid hits
+        its end.
+    """
+    period = float(period)
+    if not (math.isfinite(period) and period > 0.0):
+        raise SettingsError(f"a resampling period must be a finite number > 0, got {period!r}")
+    # the tolerance keeps the last sample where rounding puts the grid a hair past the end
+    count = int(math.floor(demo.duration / period * (1.0 + 1e-12))) + 1
+    t = demo.t[0] + np.arange(count) * period
+    t[-1] = min(t[-1], demo.t[-1])
+    arms = {}
+    for name, arm in demo.arms.items():
+        pose = np.concatenate([resample(demo.t, arm.position, t), resample(demo.t, arm.orientation, t, True)], axis=1)
+        scalars = {c: resample(demo.t, v[:, None], t)[:, 0] for c, v in arm.scalars.items()}
+        arms[name] = ArmTrajectory(pose, scalars)
+    lines = None
+    if demo.lines is not None:
+        lines = demo.lines[np.clip(np.searchsorted(demo.t, t, side="right") - 1, 0, demo.n_samples - 1)]
+    return Demonstration(demo.label, t, arms, demo.source, lines, demo.notes)
+
+
+def limit_sample_rate(demos, rate):
+    """The demonstrations, those recorded faster than ``rate`` resampled to it.
+
+    Parameters
+    ----------
+    demos : DemonstrationSet
+    rate : float
+        Hz, > 0.
+
+    Returns
+    -------
+    demos : DemonstrationSet
+        ``demos`` itself where none is faster.
+    resampled : list of (str, float)
+        Label and recorded rate (Hz, from the median sample period) of each
+        demonstration resampled.
+    """
+    rate = float(rate)
+    if not (math.isfinite(rate) and rate > 0.0):
+        raise SettingsError(f"a sample rate must be a finite number > 0, got {rate!r}")
+    period = 1.0 / rate
+    out, resampled = [], []
+    for d in demos:
+        if d.n_samples < 2:  # no rate to speak of (fit refuses it, saying why)
+            out.append(d)
+            continue
+        recorded = float(np.median(np.diff(d.t)))
+        # a grid at this very rate, made by an earlier call, is not resampled again
+        if recorded < period * (1.0 - 1e-9):
+            out.append(resample_demonstration(d, period))
+            resampled.append((d.label, 1.0 / recorded))
+        else:
+            out.append(d)
+    if not resampled:
+        return demos, resampled
+    # a recording may have become shorter than a set's usual minimum: fit says so, naming the rate
+    return DemonstrationSet(out, demos.task, min_samples=1), resampled

@@ -21,7 +21,7 @@ import numpy as np
 
 from . import __version__
 from .database import DatabaseSettings, HierarchicalDatabase, database_from_demonstrations
-from .demonstrations import HOLE_FACTOR, DemonstrationSet, Task
+from .demonstrations import HOLE_FACTOR, DemonstrationSet, Task, limit_sample_rate
 from .dmp import DMPSettings, FollowerDMPs, basis_count, basis_width, fit_follower_dmps
 from .errors import InputError, ModelFileError, SettingsError
 from .follower import Follower, FollowerSettings
@@ -417,9 +417,9 @@ RATE_SPREAD = 1.5
 MIN_SAMPLE_PERIOD = 1e-4
 
 
-def _check_common_rate(demos):
-    periods = np.array([np.median(np.diff(d.t)) for d in demos])
-    slow, fast = int(np.argmax(periods)), int(np.argmin(periods))
+def _check_not_too_fast(demos):
+    periods = np.array([np.median(np.diff(d.t)) if d.n_samples > 1 else np.inf for d in demos])
+    fast = int(np.argmin(periods))
     if periods[fast] < MIN_SAMPLE_PERIOD:
         file, line = demos[fast].where(0)
         raise InputError(
@@ -427,6 +427,12 @@ def _check_common_rate(demos):
             f"{1 / MIN_SAMPLE_PERIOD:g} Hz: resample it (t in seconds?)",
             file=file, line=line,
         )  # fmt: skip
+
+
+def _check_common_rate(demos):
+    _check_not_too_fast(demos)
+    periods = np.array([np.median(np.diff(d.t)) for d in demos])
+    slow, fast = int(np.argmax(periods)), int(np.argmin(periods))
     file, line = demos[slow].where(0)
     if periods[slow] > RATE_SPREAD * periods[fast]:
         raise InputError(
@@ -564,6 +570,11 @@ def fit_min_samples(settings=None):
 def fit(demos, settings=None, progress=None):
     """Learn a model from demonstrations: the leader database and the follower DMPs.
 
+    Demonstrations recorded faster than ``settings.database.max_sample_rate``
+    (125 Hz) are first resampled to it
+    (:func:`coarm.demonstrations.limit_sample_rate`); the model's
+    ``sample_period`` is that of the demonstrations it was fitted to.
+
     Parameters
     ----------
     demos : DemonstrationSet
@@ -602,11 +613,22 @@ def fit(demos, settings=None, progress=None):
         if isinstance(settings, dict):
             hint = " (pass Settings.from_dict(...))"
         raise TypeError(f"settings must be a coarm.Settings, got {type(settings).__name__}{hint}")
+    _check_not_too_fast(demos)  # a recording stamped in the wrong unit, before it is resampled out of sight
+    recorded = demos
+    demos, resampled = limit_sample_rate(demos, settings.database.max_sample_rate)
+    if resampled and progress is not None:
+        rates = sorted({round(r) for _, r in resampled})
+        progress(
+            f"resampled {len(resampled)} of {len(recorded)} demonstrations from {'/'.join(f'{r:g}' for r in rates)} Hz"
+            f" to {settings.database.max_sample_rate:g} Hz (--max-sample-rate)"
+        )  # fmt: skip
     need = fit_min_samples(settings)
     for d in demos:
         if d.n_samples < need:
             file, line = d.where(0)
             samples = f"{d.n_samples} sample{'' if d.n_samples == 1 else 's'}"
+            if any(label == d.label for label, _ in resampled):
+                samples += f" at {settings.database.max_sample_rate:g} Hz ({recorded[d.label].n_samples} as recorded)"
             raise InputError(
                 f"demo {d.label!r} has {samples}; fitting needs at least {need}"
                 f" ({FIT_MIN_SAMPLES} to time a motion, and the recognition window of {settings.recognition.window}"

@@ -59,9 +59,10 @@ from ..demonstrations import (
     DemonstrationSet,
     Task,
     arm_names,
+    resample,
 )
 from ..errors import CoarmError, InputError
-from ..geometry import POSE_CHANNELS, POSE_SIZE, slerp
+from ..geometry import POSE_CHANNELS, POSE_SIZE
 from .csvfiles import LeaderStream
 
 #: Pose message types, with the field holding the pose.
@@ -481,46 +482,6 @@ def _joint_position(path, topic, i, msg, request):
             f"topic {topic}, message {i + 1}: JointState has no position for joint {request.joint!r}", file=path
         )
     return positions[k]
-
-
-def resample(t_src, values, t_dst, rotation=False):
-    """Resample a recorded channel at other instants.
-
-    Parameters
-    ----------
-    t_src : ndarray, shape (k,)
-        Recorded time stamps, strictly increasing (seconds, or integer nanoseconds).
-    values : ndarray, shape (k, d)
-        Recorded values; with ``rotation=True``, unit quaternions (d = 4).
-    t_dst : ndarray, shape (n,)
-        Instants to sample, within ``[t_src[0], t_src[-1]]``, same unit.
-    rotation : bool
-        Slerp between quaternions instead of interpolating linearly.
-
-    Returns
-    -------
-    ndarray, shape (n, d)
-        Values at ``t_dst``; a recorded sample is copied exactly where
-        ``t_dst`` hits its stamp.
-    """
-    t_src = np.asarray(t_src)
-    t_dst = np.asarray(t_dst)
-    values = np.asarray(values, dtype=float)
-    k = len(t_src)
-    hit = np.searchsorted(t_src, t_dst, side="left")
-    exact = (hit < k) & (t_src[np.minimum(hit, k - 1)] == t_dst)
-    out = values[np.minimum(hit, k - 1)].copy()
-    between = ~exact
-    if between.any():
-        i1 = np.clip(hit[between], 1, k - 1)
-        i0 = i1 - 1
-        # differences first: exact in integer nanoseconds before any rounding to float
-        frac = ((t_dst[between] - t_src[i0]) / (t_src[i1] - t_src[i0])).astype(float)
-        if rotation:
-            out[between] = slerp(values[i0], values[i1], frac)
-        else:
-            out[between] = values[i0] + frac[:, None] * (values[i1] - values[i0])
-    return out
 
 
 def _discover(path, reader, arms):
