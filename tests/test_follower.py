@@ -1582,6 +1582,31 @@ def test_a_pause_well_before_a_dwell_leaves_the_tempo_of_the_motion_after_it(peg
         e = simulate_operator(
             demos, j, OperatorProfile(speed=1.0, pauses=(((start - 0.4) / d.t[-1], 3.0),)), rate=500.0, seed=1
         )
-        m = score_run(demos, e, model.follower().run(e.t, e.states))
+        m = score_run(demos, e, model.follower(tempo_standstill=0.1).run(e.t, e.states))
         assert m["overtake_max"] <= 0.02, (j, m["overtake_max"])
         assert m["position_error_mm"]["p95"] < 10.0, (j, m["position_error_mm"])
+
+
+def test_the_standstill_rule_is_off_by_default_as_it_runs_ahead_of_an_operator_slowing_into_a_dwell(peg):
+    """A pause 0.3 s before the end of ring-1's last reach, then slowing from 1.6x to 0.8x into the final dwell.
+
+    The pause's zeros in the tempo fit happen to cancel the lead that slowing at the end of a motion
+    gives (the limitation of carrying the last motion's tempo into a dwell): 0.003 of the task ahead.
+    Fitted to the faster motion since the pause alone, the rate carried into the 7 s dwell is 1.03
+    for an operator at 0.8: 0.067 ahead. Should a rule leave the standstill out without that lead,
+    this test says to reconsider the default.
+    """
+    demos, model = peg
+    d = demos[0]
+    moving = leader_speed(d, demos.task.leaders) >= 0.02  # where the pose times the operator
+    last = np.flatnonzero(moving & (d.t < 0.7 * d.t[-1]))[-1]  # the end of the reach into the final dwell
+    end = d.t[last] / d.t[-1]
+    pause = end - 0.3 / d.t[-1]
+    profile = OperatorProfile(speed=((0.0, 1.6), (pause, 1.6), (end, 0.8), (1.0, 0.8)), pauses=((pause, 0.6),))
+    e = simulate_operator(demos, 0, profile, rate=500.0, seed=0)
+    ahead = {}
+    for standstill in (0.0, 0.1):
+        run = model.follower(tempo_standstill=standstill).run(e.t, e.states)
+        ahead[standstill] = score_run(demos, e, run)["overtake_max"]
+    assert ahead[0.0] <= 0.02 < 0.04 < ahead[0.1], ahead
+    assert model.settings.recognition.tempo_standstill == 0.0

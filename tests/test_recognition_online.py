@@ -275,7 +275,7 @@ def reference_standstill_rate(wall, demo, var, duration, size, span, standstill,
             lo += 1
         if i + 1 >= 8:
             fitted = np.polyfit(wall[lo : i + 1], demo[lo : i + 1], 1, w=1.0 / np.sqrt(var[lo : i + 1]))[0]
-            if fitted < standstill:
+            if standstill > 0.0 and fitted < standstill:
                 still = i
             first = still + 1  # the motion since the standstill
             if first > lo and i + 1 - first >= 8 and duration[first : i + 1].sum() >= resume * (1 - 1e-12):

@@ -136,8 +136,8 @@ class RecognitionSettings(SettingsBase):
         low_open=True, high=60.0,
     )  # fmt: skip
     tempo_standstill: float = setting(
-        0.1, "the operator stands still while the rate fitted over tempo_window is below this", unit="demo s/s",
-        low=0.0,
+        0.0, "the operator stands still while the rate fitted over tempo_window is below this (0: never)",
+        unit="demo s/s", low=0.0,
     )  # fmt: skip
     tempo_resume: float = setting(
         0.1, "after a standstill the rate is fitted to the motion since, once there is this much of it", unit="s",
@@ -1638,7 +1638,7 @@ class TempoRegression:
         while self._n > 8 and fit[6] > self.span:  # more motion than the span: the oldest leave too
             self._drop_oldest()
         rate = _slope(fit) if self._n >= 8 else None
-        if rate is not None and rate < self.standstill_rate:
+        if rate is not None and rate < self.standstill_rate and self.standstill_rate > 0.0:
             moving[:] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # standing still: the motion starts after this
         self._since += 1
         if self._since >= self.size:
