@@ -464,22 +464,20 @@ def test_settings_that_disagree_with_the_database_metric_are_refused(arrays, tmp
     expect_refused(path, "distance weights 1, 0.03", "settings say 5, 0.03")
 
 
-def test_demonstrations_at_different_rates_are_refused():
-    from coarm import InputError
+def test_demonstrations_at_different_rates_are_fitted_at_the_slowest():
     from coarm.demonstrations import Demonstration
 
     demos = synthetic_set((40, 44))
     slow = demos[1]
-    t = slow.t[0] + 5.0 * (slow.t - slow.t[0])  # the same samples, five times as far apart
+    t = slow.t[0] + 5.0 * (slow.t - slow.t[0])  # the same samples, five times as far apart: 20 Hz
     mixed = DemonstrationSet([demos[0], Demonstration("slow", t, slow.arms)], demos.task)
-    with pytest.raises(InputError, match=r"different rates: 'slow' every 50 ms, 'demo-0' every 10 ms"):
-        fit(mixed)
-    # within the allowed spread (irregular or slightly different rates) it fits
-    t = slow.t[0] + 1.4 * (slow.t - slow.t[0])
-    fit(DemonstrationSet([demos[0], Demonstration("slow", t, slow.arms)], demos.task))
+    said = []
+    model = fit(mixed, progress=said.append)
+    assert model.sample_period == pytest.approx(0.05)
+    assert said[0] == "resampled 1 of 2 demonstrations from 100 Hz to 20 Hz (the slowest recording's rate)", said
 
 
-def test_demonstrations_at_different_rates_are_refused_naming_the_file(tmp_path, capsys):
+def test_demonstrations_at_different_rates_are_fitted_at_the_slowest_saying_so(tmp_path, capsys):
     from coarm import cli
     from coarm.io import write_demonstrations
 
@@ -495,11 +493,9 @@ def test_demonstrations_at_different_rates_are_refused_naming_the_file(tmp_path,
         r[header.index("t")] = repr(t0 + 5.0 * (float(r[header.index("t")]) - t0))
     path.write_text("\n".join([lines[0], *(",".join(r) for r in rows)]) + "\n")
     capsys.readouterr()
-    assert cli.main(["fit", str(path), "-o", str(tmp_path / "m.npz")]) == 1
-    errors = [line for line in capsys.readouterr().err.splitlines() if "error:" in line]
-    line = 2 + [r[header.index("demo")] for r in rows].index(demos[1].label)
-    assert len(errors) == 1 and f"{path}:{line}: demonstrations sampled at different rates" in errors[0], errors
-    assert not (tmp_path / "m.npz").exists()
+    assert cli.main(["fit", str(path), "-o", str(tmp_path / "m.npz")]) == 0
+    err = capsys.readouterr().err
+    assert "coarm fit: resampled 1 of 2 demonstrations from 100 Hz to 20 Hz (the slowest recording's rate)" in err
 
 
 def test_demonstrations_recorded_faster_than_125hz_are_fitted_at_125hz():
@@ -521,6 +517,11 @@ def test_demonstrations_recorded_faster_than_125hz_are_fitted_at_125hz():
     # the rate is a setting: raised, the recording is fitted as it is
     kept = fit(demos, Settings().replace(max_sample_rate=1000.0))
     assert kept.sample_period == pytest.approx(0.001)
+    # below 10 Hz a database cannot time a human motion (at 4 Hz a follower was 75.7 mm off, saying following)
+    from coarm.errors import SettingsError
+
+    with pytest.raises(SettingsError, match="max_sample_rate"):
+        Settings().replace(max_sample_rate=4.0)
 
 
 def test_a_demonstration_too_short_once_resampled_is_refused_saying_so():
@@ -562,6 +563,19 @@ def test_fit_warnings_name_what_looks_wrong_and_nothing_else(tmp_path):
         still.append(Demonstration(demo.label, demo.t, arms))
     (warning,) = fit_warnings(DemonstrationSet(still, demos.task))
     assert "the leader (leader) never moves faster than 0 m/s" in warning and "right arm?" in warning
+    # ... recorded at 1 kHz with 0.02 mm of sensor noise: divided by 1 ms steps the noise read as 0.1 m/s
+    # of motion, but the model is fitted to the 8 ms means, and so is the warning
+    rng = np.random.default_rng(0)
+    fast = []
+    for demo in demos:
+        t = demo.t[0] + 0.1 * (demo.t - demo.t[0])
+        arms = dict(demo.arms)
+        pose = np.repeat(arms["leader"].pose[:1], demo.n_samples, axis=0)
+        pose[:, :3] += rng.normal(0.0, 2e-5, (demo.n_samples, 3))
+        arms["leader"] = type(arms["leader"])(pose)
+        fast.append(Demonstration(demo.label, t, arms))
+    (warning,) = fit_warnings(DemonstrationSet(fast, demos.task))
+    assert "the leader (leader) never moves faster than" in warning, warning
 
 
 def test_fits_run_blas_on_one_thread():

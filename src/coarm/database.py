@@ -74,7 +74,9 @@ class DatabaseSettings(SettingsBase):
     The recognition window, the transition graph and ``min_node_size`` count
     samples, so they mean what they say at one sample rate: demonstrations
     recorded faster than ``max_sample_rate`` (125 Hz, the paper's; a window of
-    3 samples spans 24 ms) are resampled to it before fitting. At 1 kHz a
+    3 samples spans 24 ms; at least 10 Hz, the slowest that times a human
+    motion) are resampled to it before fitting, or to the slowest recording's
+    rate where that is lower (the database compares at one period). At 1 kHz a
     window spanned 3 ms, consecutive samples nearly always shared a node, and
     the built-in executions' follower ended 70-76 mm p95 off (wander, hard,
     intent-change) where 125 Hz recordings of the same motion give 1-14 mm.
@@ -100,8 +102,8 @@ class DatabaseSettings(SettingsBase):
     seed: int = setting(0, "seed of the k-means++ start", low=0, high=2**63 - 1)
     lloyd_iterations: int = setting(25, "most Lloyd iterations per split", low=1, high=10000)
     max_sample_rate: float = setting(
-        125.0, "demonstrations recorded faster are resampled to this rate before fitting", unit="Hz", low=0.0,
-        low_open=True, high=1.0 / 1e-4,
+        125.0, "demonstrations recorded faster are resampled to this rate (or the slowest one's) before fitting",
+        unit="Hz", low=10.0, high=1.0 / 1e-4,
     )  # fmt: skip
 
     def _check(self):

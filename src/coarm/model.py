@@ -528,7 +528,8 @@ def fit_warnings(demos, settings=None):
     # leader never does can be fitted, but no follower of it keeps pace (a leader copied from the wrong arm?)
     rs, ds = settings.recognition, settings.database
     fastest = 0.0
-    for d in demos:
+    # as the model sees it: a fast recording's sensor noise, divided by its short steps, reads as motion
+    for d in limit_sample_rate(demos, ds.max_sample_rate)[0]:
         state = d.state(demos.task.leaders)
         if len(state) > 1:
             moved = pose_distance(state[1:], state[:-1], ds.position_weight, ds.orientation_weight)
@@ -570,9 +571,9 @@ def fit_min_samples(settings=None):
 def fit(demos, settings=None, progress=None):
     """Learn a model from demonstrations: the leader database and the follower DMPs.
 
-    Demonstrations recorded faster than ``settings.database.max_sample_rate``
-    (125 Hz) are first resampled to it
-    (:func:`coarm.demonstrations.limit_sample_rate`); the model's
+    The demonstrations are first brought to one rate, the slower of
+    ``settings.database.max_sample_rate`` (125 Hz) and the slowest
+    recording's (:func:`coarm.demonstrations.limit_sample_rate`); the model's
     ``sample_period`` is that of the demonstrations it was fitted to.
 
     Parameters
@@ -591,10 +592,10 @@ def fit(demos, settings=None, progress=None):
     Raises
     ------
     InputError
-        A demonstration with fewer samples than :func:`fit_min_samples`, or
-        demonstrations sampled at rates more than :data:`RATE_SPREAD` times
-        apart: the recognizer compares the leader with the demonstrations
-        sample by sample at one sample period, so they must share one.
+        A demonstration with fewer samples than :func:`fit_min_samples`
+        (after resampling), one sampled faster than 10 kHz, or (which the
+        resampling leaves only for a hand-made set) demonstrations sampled at
+        rates more than :data:`RATE_SPREAD` times apart.
     TypeError
         ``demos`` is not a DemonstrationSet or ``settings`` not a Settings.
     """
@@ -615,12 +616,13 @@ def fit(demos, settings=None, progress=None):
         raise TypeError(f"settings must be a coarm.Settings, got {type(settings).__name__}{hint}")
     _check_not_too_fast(demos)  # a recording stamped in the wrong unit, before it is resampled out of sight
     recorded = demos
-    demos, resampled = limit_sample_rate(demos, settings.database.max_sample_rate)
+    demos, resampled, target = limit_sample_rate(demos, settings.database.max_sample_rate)
     if resampled and progress is not None:
-        rates = sorted({round(r) for _, r in resampled})
+        rates = sorted({float(f"{r:.3g}") for _, r in resampled})
+        why = "--max-sample-rate" if target == settings.database.max_sample_rate else "the slowest recording's rate"
         progress(
             f"resampled {len(resampled)} of {len(recorded)} demonstrations from {'/'.join(f'{r:g}' for r in rates)} Hz"
-            f" to {settings.database.max_sample_rate:g} Hz (--max-sample-rate)"
+            f" to {target:.3g} Hz ({why})"
         )  # fmt: skip
     need = fit_min_samples(settings)
     for d in demos:
@@ -628,7 +630,7 @@ def fit(demos, settings=None, progress=None):
             file, line = d.where(0)
             samples = f"{d.n_samples} sample{'' if d.n_samples == 1 else 's'}"
             if any(label == d.label for label, _ in resampled):
-                samples += f" at {settings.database.max_sample_rate:g} Hz ({recorded[d.label].n_samples} as recorded)"
+                samples += f" at {target:.3g} Hz ({recorded[d.label].n_samples} as recorded)"
             raise InputError(
                 f"demo {d.label!r} has {samples}; fitting needs at least {need}"
                 f" ({FIT_MIN_SAMPLES} to time a motion, and the recognition window of {settings.recognition.window}"
