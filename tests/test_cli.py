@@ -504,6 +504,10 @@ def test_evaluate_on_your_own_demonstrations(files, tmp_path, capsys):
     overall = result["summary"]["overall"]["coarm"]
     assert np.isfinite(overall["position_error_mm"]["median"]) and 0.0 <= overall["holding_fraction"] <= 1.0
     assert sum(f"coarm evaluate: {label} held out: fitting on 2 demonstrations" in err for label in labels) == 3
+    # every model setting is an option, as for coarm fit: the models it fits take them
+    status, out, err = main(capsys, "evaluate", "--demos", demos, "--orientation-weight", "0.01", "--json", out_json)
+    assert status == 0, err
+    assert json.loads(out_json.read_text())["demos"]["settings"]["database"]["orientation_weight"] == 0.01
 
 
 def test_evaluate_demos_refuses_what_it_cannot_do_in_one_line(files, tmp_path, capsys):
@@ -518,6 +522,8 @@ def test_evaluate_demos_refuses_what_it_cannot_do_in_one_line(files, tmp_path, c
         (["--demos", demos, "--jigsaws", tmp_path], "not with --jigsaws"),
         (["--leader", "psm_right"], "--leader is for what --demos reads"),
         (["--demos", demos, "--leader", "nobody"], "nobody"),
+        (["--orientation-weight", "0.01"], "--orientation-weight is for the models --demos fits"),
+        (["--demos", demos, "--max-sample-rate", "4"], "--max-sample-rate must be"),
     ):
         status, out, err = main(capsys, "evaluate", *args, "--json", tmp_path / "r.json")
         assert words in assert_error(status, err, tmp_path / "r.json"), (args, err)

@@ -47,13 +47,15 @@ def _setting_flags(sections):
     return flags
 
 
-def _add_settings(p, sections, title):
-    """One option per setting of the given sections, with unit and default in its help."""
+def _add_settings(p, sections, title, skip=()):
+    """One option per setting of the given sections, with unit and default in its help (but the ``skip`` flags)."""
     import dataclasses
 
     group = p.add_argument_group(title)
     kinds = _settings_sections()
     for (section, name), flag in _setting_flags(sections).items():
+        if flag in skip:
+            continue
         f = next(x for x in dataclasses.fields(kinds[section]) if x.name == name)
         meta = f.metadata
         unit = f" [{meta['unit']}]" if meta.get("unit") else ""
@@ -374,13 +376,16 @@ def _evaluate_args(p):
         "--demos",
         metavar="DEMOS",
         help="evaluate on your own demonstrations instead of the built-in suite (anything coarm fit reads): "
-        "leave-one-demonstration-out, on the default settings",
+        "leave-one-demonstration-out, each model fitted with coarm fit's settings and the options below",
     )
     from .io import READERS
 
     p.add_argument("--format", default="auto", choices=["auto", *sorted(READERS)],
                    help="--demos: input format, as for coarm fit (default: from the path)")  # fmt: skip
     _demonstration_options(p, prefix="--demos: ")
+    # --seed is the built-in suite's here: the k-means++ seed of the database keeps its default
+    _add_settings(p, ("database", "recognition", "dmp", "follower"), "--demos: model settings, as for coarm fit",
+                  skip=("--seed",))  # fmt: skip
 
 
 def _write_json(path, document):
@@ -408,6 +413,14 @@ def _evaluate_run(args):
         if given or args.format != "auto":
             flag = "--" + (given[0].replace("_", "-") if given else "format")
             raise CoarmError(f"{flag} is for what --demos reads: give --demos DEMOS")
+        flags = _setting_flags(_settings_sections())
+        for key, value in vars(args).items():
+            if key.startswith("setting__") and value is not None:
+                _, section, name = key.split("__", 2)
+                raise CoarmError(
+                    f"{flags[(section, name)]} is for the models --demos fits: the built-in suite and the real "
+                    "recordings are evaluated on their own settings (give --demos DEMOS)"
+                )
     else:
         others = [flag for flag, given in (("--jigsaws", args.jigsaws), ("--peeling", args.peeling),
                                            ("--plots", args.plots), ("--quick", args.quick)) if given]  # fmt: skip
@@ -459,11 +472,14 @@ def _evaluate_own(args):
     """``coarm evaluate --demos``: leave-one-demonstration-out on the user's recordings."""
     from . import evaluation
 
+    settings = _settings_from(args)  # refused before the recordings are read
     demos = _read_demos(args)
     if len(demos) < 2:
         raise CoarmError(f"{args.demos}: a held-out evaluation needs at least two demonstrations, found {len(demos)}")
     _say("evaluate", f"{len(demos)} demonstrations, {demos.n_samples} samples: each held out in turn")
-    result = evaluation.evaluate_demonstrations(demos, progress=lambda text: _say("evaluate", text), source=args.demos)
+    result = evaluation.evaluate_demonstrations(
+        demos, settings, progress=lambda text: _say("evaluate", text), source=args.demos
+    )
     print(f"## Your demonstrations ({args.demos}): {result['protocol'].split(';')[0]}\n")
     print("```")
     print(evaluation.format_held_out(result["summary"]))
