@@ -127,6 +127,21 @@ def test_the_scalar_rate_limit_is_stored_and_an_older_file_without_it_has_the_de
     assert back.settings.follower.max_scalar_rate_factor == 2.0 and back.settings == small.settings
 
 
+def test_an_older_file_without_the_sample_rate_limit_says_the_rate_it_was_fitted_at(tmp_path):
+    # before fit resampled recordings faster than 125 Hz, a 1 kHz recording was fitted as it was: the
+    # file's settings, read back, must not claim the 125 Hz limit its database was never held to
+    demos = synthetic_set((40, 44))
+    fast = DemonstrationSet([Demonstration(d.label, d.t[0] + 0.1 * (d.t - d.t[0]), d.arms) for d in demos], demos.task)
+    for rate, want in ((1000.0, 1000.0), (125.0, 125.0)):
+        model = fit(fast, Settings().replace(max_sample_rate=rate))
+        model.save(tmp_path / "m.npz")
+        arrays = read_npz(tmp_path / "m.npz")
+        values = json.loads(str(arrays["model.settings"]))
+        del values["database"]["max_sample_rate"]
+        old = _write(tmp_path / "old.npz", _changed(arrays, model__settings=np.array(json.dumps(values))))
+        assert load(old).settings.database.max_sample_rate == pytest.approx(want)
+
+
 # --------------------------------------------------------------------------------------
 # refused files: one clear line each
 

@@ -353,10 +353,15 @@ class Model:
             )
         try:
             header = json.loads(text("model.header"))
-            settings = Settings.from_dict(json.loads(text("model.settings")))
+            values = json.loads(text("model.settings"))
             task = Task(tuple(header["leaders"]), tuple(header["followers"]))
             labels = [str(x) for x in header["labels"]]
             period = float(header["sample_period"])
+            database = values.get("database") if isinstance(values, dict) else None
+            if isinstance(database, dict) and "max_sample_rate" not in database and period > 0.0:
+                # written before fit resampled fast recordings: it was fitted at its own rate, and says so
+                database["max_sample_rate"] = min(max(125.0, 1.0 / period), 1.0 / MIN_SAMPLE_PERIOD)
+            settings = Settings.from_dict(values)
         except ModelFileError:
             raise
         except (ValueError, KeyError, TypeError, SettingsError) as e:
