@@ -81,16 +81,22 @@ def _boolean(text):
     raise argparse.ArgumentTypeError(f"expected yes or no, got {text!r}")
 
 
+def _given_settings(args):
+    """``{(section, name): value}`` of the setting options the user gave."""
+    given = {}
+    for key, value in vars(args).items():
+        if key.startswith("setting__") and value is not None:
+            _, section, name = key.split("__", 2)
+            given[(section, name)] = value
+    return given
+
+
 def _settings_from(args, base=None):
     """The settings with every option the user gave applied."""
     from .errors import SettingsError
     from .model import Settings
 
-    changes = {}
-    for key, value in vars(args).items():
-        if key.startswith("setting__") and value is not None:
-            _, section, name = key.split("__", 2)
-            changes[f"{section}__{name}"] = value
+    changes = {f"{section}__{name}": value for (section, name), value in _given_settings(args).items()}
     base = Settings() if base is None else base
     if not changes:
         return base
@@ -413,14 +419,13 @@ def _evaluate_run(args):
         if given or args.format != "auto":
             flag = "--" + (given[0].replace("_", "-") if given else "format")
             raise CoarmError(f"{flag} is for what --demos reads: give --demos DEMOS")
-        flags = _setting_flags(_settings_sections())
-        for key, value in vars(args).items():
-            if key.startswith("setting__") and value is not None:
-                _, section, name = key.split("__", 2)
-                raise CoarmError(
-                    f"{flags[(section, name)]} is for the models --demos fits: the built-in suite and the real "
-                    "recordings are evaluated on their own settings (give --demos DEMOS)"
-                )
+        given = _given_settings(args)
+        if given:
+            flag = _setting_flags(_settings_sections())[next(iter(given))]
+            raise CoarmError(
+                f"{flag} is for the models --demos fits: the built-in suite and the real recordings are "
+                "evaluated on their own settings (give --demos DEMOS)"
+            )
     else:
         others = [flag for flag, given in (("--jigsaws", args.jigsaws), ("--peeling", args.peeling),
                                            ("--plots", args.plots), ("--quick", args.quick)) if given]  # fmt: skip

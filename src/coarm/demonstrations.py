@@ -624,13 +624,12 @@ def cell_average(t_src, values, t_dst, half_width):
         u = (tau - ts[i])[:, None]
         return cumulative[i] + x[i] * u + 0.5 * slope[i] * u * u
 
-    w = np.minimum(np.minimum(half_width, td - ts[0]), ts[-1] - td)
-    w = np.maximum(w, 0.0)
-    out = resample(ts, x, td)  # the value at the instant, where the cell is empty
+    w = np.maximum(np.minimum(np.minimum(half_width, td - ts[0]), ts[-1] - td), 0.0)
     wide = w > 0.0
-    if wide.any():
-        lo, hi = td[wide] - w[wide], td[wide] + w[wide]
-        out[wide] = (integral(hi) - integral(lo)) / (2.0 * w[wide])[:, None]
+    out = np.empty((len(td), x.shape[1]))
+    out[~wide] = resample(ts, x, td[~wide])  # the value at the instant, where the cell is empty (the ends)
+    lo, hi = td[wide] - w[wide], td[wide] + w[wide]
+    out[wide] = (integral(hi) - integral(lo)) / (2.0 * w[wide])[:, None]
     return out
 
 

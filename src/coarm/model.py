@@ -435,7 +435,6 @@ def _check_not_too_fast(demos):
 
 
 def _check_common_rate(demos):
-    _check_not_too_fast(demos)
     periods = np.array([np.median(np.diff(d.t)) for d in demos])
     slow, fast = int(np.argmax(periods)), int(np.argmin(periods))
     file, line = demos[slow].where(0)

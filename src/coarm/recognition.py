@@ -1643,7 +1643,6 @@ class TempoRegression:
         self._since += 1
         if self._since >= self.size:
             self._resum()
-            moving = self._moving
         if 8.0 <= moving[5] < self._n and moving[6] >= self.resume:
             since_standstill = _slope(moving)
             if since_standstill is not None:
@@ -1674,9 +1673,9 @@ class TempoRegression:
         else:  # the measurements wrap around the ring: both pieces, in storage order
             keep = np.r_[0 : lo + n - size, lo:size]
         x, y, w, d = self._x[keep], self._y[keep], self._w[keep], self._d[keep]
-        self._fit = _sums(x, y, w, d)
         k = n - int(self._moving[5])  # the motion since the standstill is the newest measurements
-        self._moving = _sums(x[k:], y[k:], w[k:], d[k:])
+        self._fit[:] = _sums(x, y, w, d)  # in place: update holds the lists
+        self._moving[:] = _sums(x[k:], y[k:], w[k:], d[k:])
         self._since = 0
 
 
