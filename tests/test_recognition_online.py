@@ -371,14 +371,14 @@ def _track_inputs(rng, db, runs, settings):
     s = settings
     params = (
         PERIOD, s.forward_spread, s.backward_spread, s.tempo_uncertainty, -s.switch_cost, s.match_tolerance,
-        _TIMING_HORIZON, s.tempo_speed,
+        _TIMING_HORIZON, s.tempo_speed, float(rng.choice([s.tempo_speed, s.tempo_slow_speed, 0.0])),
     )  # fmt: skip
     current = int(rng.integers(0, n_demos))
     return kept, kept_scores, y, tracks, params, current
 
 
 #: The kernel's outputs, in order.
-OUTPUTS = ("t", "blind", "late", "v", "near", "run", "jumped", "time", "var", "summary")
+OUTPUTS = ("t", "blind", "late", "v", "near", "run", "jumped", "time", "var", "speed", "summary")
 
 
 def _outputs(n_demos):
@@ -735,3 +735,50 @@ def test_run_starts_loop_matches_numpy(seed, monkeypatch):
             R._run_starts_loop(db.sample_state, averaged, slack, segment_end, tolerance, db.n_arms,
                                db.position_weight, db.orientation_weight, got)  # fmt: skip
             assert np.array_equal(got, expect)
+
+
+def _slow_spiral(label, seconds=20.0, rate=125.0):
+    """A leader drawing a spiral at about 9 mm/s (slower than ``tempo_speed``), the follower an arc beside it."""
+    from coarm import ArmTrajectory, Demonstration
+
+    t = np.arange(0.0, seconds, 1.0 / rate)
+    u = t / seconds
+    angle = 2.0 * np.pi * u
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1))
+    leader = np.stack([0.03 * np.cos(angle), 0.03 * np.sin(angle), 0.02 * u], axis=1)
+    follower = np.stack([0.3 + 0.05 * u, 0.04 * np.sin(angle), 0.01 * np.cos(angle)], axis=1)
+    arms = {"leader": ArmTrajectory(np.hstack([leader, q])), "follower": ArmTrajectory(np.hstack([follower, q]))}
+    return Demonstration(label, t, arms)
+
+
+@pytest.mark.parametrize("slow_speed", [0.005, 0.0])
+def test_slow_motion_times_the_operator_after_a_pause(slow_speed):
+    # a leader that never moves as fast as tempo_speed (2 cm/s: a surgeon's tool tying a knot moves slower
+    # two thirds of the time): after a pause the 0.5 s fit held the pause's rate of zero until faster motion
+    # came, which here never does, and the follower, fed the stale rate forward, ran 1 demonstration second
+    # behind the operator for 20 s on the JIGSAWS knot tying. The slow motion since, fitted over 2 s, takes over.
+    from coarm import DemonstrationSet
+    from coarm.model import Settings
+
+    demos = DemonstrationSet([_slow_spiral("spiral")])
+    settings = Settings(recognition=RecognitionSettings(tempo_slow_speed=slow_speed))
+    model = fit(demos, settings)
+    e = simulate_operator(demos, 0, OperatorProfile(speed=0.5, pauses=((0.3, 2.0),)), rate=125.0)
+    follower = model.follower()
+    tempo, phase = np.zeros(len(e.t)), np.zeros(len(e.t))
+    for i, t in enumerate(e.t):
+        follower.step(float(t), e.states[i])
+        tempo[i], phase[i] = follower.recognizer.result.rate, follower.dmp.progress
+    resumed = e.t[np.flatnonzero(e.paused)[-1]]
+    later = e.t > resumed + 3.0
+    lag = (e.phase - phase)[later] * demos[0].duration  # demonstration seconds
+    if slow_speed > 0.0:
+        # the pause leaves the slow fit where it ends: 1.5 s on, the rate is the operator's (a fit that
+        # kept the pause's zeros had set a quarter of it, and it stuck where nothing faster came)
+        soon = (e.t > resumed + 1.5) & (e.phase < 0.98)
+        assert np.all(np.abs(tempo[soon] - 0.5) < 0.05), (tempo[soon].min(), tempo[soon].max())
+        assert np.all(np.abs(lag) < 0.3), (lag.min(), lag.max())
+        assert np.all(phase - e.phase <= 0.01)  # never ahead
+    else:  # what the default mends: the rate of the pause, fed forward, holds the follower back
+        assert tempo[-1] < 0.1, tempo[-1]
+        assert np.median(lag) > 0.5, np.median(lag)

@@ -135,6 +135,11 @@ class RecognitionSettings(SettingsBase):
         0.5, "the operator's rate is fitted to this much of the latest informative motion", unit="s", low=0.0,
         low_open=True, high=60.0,
     )  # fmt: skip
+    tempo_slow_speed: float = setting(
+        0.005, "where the demonstrated leader moves slower than tempo_speed but at least this fast, the rate is "
+        "fitted over 4 tempo_window of such motion, and taken once 2 tempo_window of it came with nothing faster "
+        "and it shows the operator moving (0: never)", unit="m/s", low=0.0,
+    )  # fmt: skip
     tempo_standstill: float = setting(
         0.0, "the operator stands still while the rate fitted over tempo_window is below this (0: never)",
         unit="demo s/s", low=0.0,
@@ -943,6 +948,17 @@ class ObservationWindow:
 #: Inside the match tolerance, sample distances still count this much (so a moving leader
 #: is timed by its data, to a fraction of the tolerance, while noise in a dwell is not).
 _IN_TOLERANCE_WEIGHT = 0.02
+#: The slow-motion tempo fit (``tempo_slow_speed``) spans this many ``tempo_window`` of such motion ...
+SLOW_SPAN = 4.0
+#: ... and sets the rate once this many of them came with no faster measurement ...
+SLOW_TAKEOVER = 2.0
+#: ... and it says the operator moves at least this fast (demonstration s/s); where its latest
+#: tempo_window says less, the operator stands still and the fit starts again after. A standstill is no
+#: slow motion: the speed law halts the follower with the operator anyway, and a rate of zero, or one on
+#: its way there, set in a pause at the slow end of a reach would be carried into the dwell after it,
+#: through which the follower would crawl (0.4x, a 3 s pause: 75 mm p95 behind, where the rate from
+#: before the pause kept it within 5 mm).
+SLOW_MIN_RATE = 0.1
 #: Demonstration seconds either side of a track's prediction over which the leader's pose is
 #: read as a measurement of the time for the tempo filter.
 _TIMING_HORIZON = 0.5
@@ -1263,11 +1279,24 @@ def _along_path(r, dist, run_next, run_prev, run_state, run_lo, run_hi, y, n_arm
         dist = step_dist
 
 
+def _timed(speed, width, min_speed, measure_speed, period, tolerance):
+    """Whether the pose times the leader on a run of this speed and width (seconds).
+
+    Where the demonstrated leader moves at least ``min_speed`` a run at most two
+    sample periods wide; slower, down to ``measure_speed``, a run along which the
+    leader moves no more than the match tolerance (at 125 Hz a leader at 9 mm/s
+    spans about four samples per run): a dwell is neither.
+    """
+    if speed < measure_speed or speed <= 0.0:
+        return False
+    return width <= 2.0 * period or (speed < min_speed and width * speed <= tolerance)
+
+
 def _track_reference(
     kept, kept_scores, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed, run_next, run_prev,
     y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, reentry_limit, period, sigma_f,
-    sigma_b, growth, jump, tolerance, horizon, min_speed, current,
-    out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
+    sigma_b, growth, jump, tolerance, horizon, min_speed, measure_speed, current,
+    out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, out_speed, summary,
 ):  # fmt: skip
     """One update of the per-demonstration tracks (NumPy reference of :func:`_track_kernel`)."""
     if len(kept):
@@ -1289,6 +1318,7 @@ def _track_reference(
     near_h = (hi >= pred - horizon) & (lo <= pred + horizon)
     out_time[:] = 0.0
     out_var[:] = np.inf
+    out_speed[:] = 0.0
     if near_h.any():
         cand = np.flatnonzero(near_h)
         order_h = cand[np.lexsort((idx[cand], ds[cand], demo[cand]))]  # per demo: nearest, then earliest run
@@ -1298,10 +1328,11 @@ def _track_reference(
             r = _along_path_reference(
                 idx[k], ds[k], run_next, run_prev, run_state, run_lo, run_hi, y, wp, wq, pred[k], horizon
             )
-            if run_speed[r] >= min_speed and run_hi[r] - run_lo[r] <= 2.0 * period:
+            if _timed(run_speed[r], run_hi[r] - run_lo[r], min_speed, measure_speed, period, tolerance):
                 spread = tolerance / run_speed[r]
                 out_time[demo[k]] = _path_time_reference(r, run_next, run_prev, run_state, run_lo, y, wp, wq)
                 out_var[demo[k]] = spread * spread + (run_hi[r] - run_lo[r] + period) ** 2 / 12.0
+                out_speed[demo[k]] = run_speed[r]
 
     # the tracks: continue near the prediction, or re-enter from the best track
     reenter = float(np.max(v_track)) + jump
@@ -1381,13 +1412,14 @@ _ROW_DISTANCE = jit(_row_distance)
 _RUN_STARTS = jit(_run_starts_loop)
 _ALONG_PATH = jit(_along_path)
 _PATH_TIME = jit(_path_time)
+_TIMED = jit(_timed)
 
 
 def _track_kernel(
     kept, kept_scores, n_kept, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed, run_next,
     run_prev, y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, reentry_limit, period,
-    sigma_f, sigma_b, growth, jump, tolerance, horizon, min_speed, current,
-    out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, summary,
+    sigma_f, sigma_b, growth, jump, tolerance, horizon, min_speed, measure_speed, current,
+    out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, out_speed, summary,
     w_all, w_moving, select, run_dist,
 ):  # fmt: skip
     """One update of the per-demonstration tracks, as loops (compiled with numba).
@@ -1410,8 +1442,11 @@ def _track_kernel(
     nearer neighbour: :func:`_along_path_reference`, :func:`_path_time_reference`), with the variance
     ``(tolerance / speed)^2`` of timing a pose known to ``tolerance`` on a leader
     moving at ``speed``, where the demonstrated leader moves at least
-    ``min_speed``; elsewhere (a dwell, the slow end of a reach) the variance is
-    infinite: no measurement.
+    ``measure_speed`` (:func:`_timed`); elsewhere (a dwell, the slow end of a
+    reach) the variance is infinite: no measurement. ``out_speed`` is that
+    speed (0 without a measurement): the recognizer fits measurements slower
+    than ``min_speed`` apart. ``min_speed`` alone decides where a track is
+    blind.
 
     ``summary`` receives the best track (ties keep ``current``), the runner-up
     and the nearest distance over all demonstrations. ``w_all``, ``w_moving``,
@@ -1498,14 +1533,16 @@ def _track_kernel(
         if r >= 0:
             r = _ALONG_PATH(r, w_all[d], run_next, run_prev, run_state, run_lo, run_hi, y, n_arms, wp, wq,
                             t_track[d] + rate * dt, horizon)  # fmt: skip
-        if r >= 0 and run_speed[r] >= min_speed and run_hi[r] - run_lo[r] <= 2.0 * period:
+        if r >= 0 and _TIMED(run_speed[r], run_hi[r] - run_lo[r], min_speed, measure_speed, period, tolerance):
             # the pose times the leader to about tolerance / speed where the demonstrated leader moves
             spread = tolerance / run_speed[r]
             out_time[d] = _PATH_TIME(r, run_next, run_prev, run_state, run_lo, y, n_arms, wp, wq)
             out_var[d] = spread * spread + (run_hi[r] - run_lo[r] + period) ** 2 / 12.0
+            out_speed[d] = run_speed[r]
         else:
             out_time[d] = 0.0
             out_var[d] = np.inf
+            out_speed[d] = 0.0
         if out_v[d] > top:
             top = out_v[d]
     nearest = np.inf
@@ -1595,6 +1632,16 @@ class TempoRegression:
         self._w = np.zeros(self.size)
         self._d = np.zeros(self.size)
         self.reset(0.0)
+
+    @property
+    def count(self):
+        """int: measurements in the fit."""
+        return self._n
+
+    @property
+    def seconds(self):
+        """float: seconds of motion the measurements in the fit stand for."""
+        return self._fit[6]
 
     def reset(self, rate):
         """Forget every measurement; the rate is ``rate`` until there are enough."""
@@ -1848,6 +1895,14 @@ class Recognizer:
         self._tempo = TempoRegression(
             max(int(round(s.tempo_window / self.period)), 8), s.tempo_window, s.tempo_standstill, s.tempo_resume
         )
+        # the slow motion since the last faster measurement, fitted over a longer window (each measurement
+        # is less precise); it sets the rate once it covers SLOW_TAKEOVER tempo windows
+        self._slow = TempoRegression(
+            max(int(round(SLOW_SPAN * s.tempo_window / self.period)), 8), SLOW_SPAN * s.tempo_window
+        )
+        # ... and over its latest tempo_window alone: a standstill shows there at once, not 2 s later
+        self._slow_recent = TempoRegression(max(int(round(s.tempo_window / self.period)), 8), s.tempo_window)
+        self._speed = np.zeros(n)
         self._args = (
             runs["node_start"], runs["node_stop"], runs["state"], runs["demo"], runs["lo"], runs["hi"], runs["speed"],
             runs["next"], runs["prev"],
@@ -1855,7 +1910,8 @@ class Recognizer:
         self._geometry = (db.n_arms, db.position_weight, db.orientation_weight, s.distance_weight)
         self._params = (
             self.period, s.forward_spread, s.backward_spread, s.tempo_uncertainty, -s.switch_cost, s.match_tolerance,
-            _TIMING_HORIZON, s.tempo_speed,
+            _TIMING_HORIZON, s.tempo_speed, s.tempo_speed if s.tempo_slow_speed == 0.0 else
+            min(s.tempo_slow_speed, s.tempo_speed),
         )  # fmt: skip
         self._summary = np.zeros(3)
         self.reset()
@@ -1893,6 +1949,8 @@ class Recognizer:
         self._v[:] = 0.0
         self._rate = self.settings.initial_rate
         self._tempo.reset(self._rate)
+        self._slow.reset(0.0)
+        self._slow_recent.reset(0.0)
         self._clock = 0.0
         self._demo = 0
         self._last_grid = -math.inf
@@ -1958,7 +2016,7 @@ class Recognizer:
         y = window[-1]
         outputs = (
             self._t_new, self._blind_new, self._late_new, self._v_new, self._near, self._run_new, self._jumped,
-            self._time, self._var, self._summary,
+            self._time, self._var, self._speed, self._summary,
         )  # fmt: skip
         self._reentry_limit(dt, elapsed)
         tracks = (self._t, self._blind, self._late, self._run, self._v, self._rate, dt, self._limit)
@@ -1998,10 +2056,32 @@ class Recognizer:
         self._clock += elapsed
         if r.switched or r.jumped or self._run[best] < 0:
             self._tempo.restart()
+            self._slow.restart()
+            self._slow_recent.restart()
         elif self._var[best] < math.inf:
             # what the leader's pose says about the time, whatever the prior: precise where the
             # demonstrated leader moves, nothing inside a dwell (whose samples all look alike)
-            self._tempo.update(self._clock, self._time[best], self._var[best], s.max_rate, dt)
+            if self._speed[best] >= s.tempo_speed:
+                self._tempo.update(self._clock, self._time[best], self._var[best], s.max_rate, dt)
+                self._slow.restart()
+                self._slow_recent.restart()
+            else:
+                # slower motion times the operator less precisely per sample, and near a dwell noise
+                # biases it towards the dwell: it counts only where it goes on for a while with nothing
+                # faster (a slow manipulation, not the slow end of a reach) and shows motion, then it sets
+                # the rate and the fast fit's measurements, from before, go
+                slow, recent = self._slow, self._slow_recent
+                recent.update(self._clock, self._time[best], self._var[best], s.max_rate, dt)
+                if recent.count >= 8 and recent.rate < SLOW_MIN_RATE:
+                    # a standstill: the slow motion is timed from where it ends (its zeros held in a fit
+                    # four times as long had set a quarter of the rate after a 2 s pause in slow motion,
+                    # and it stuck through the slow stretch that followed: 11 mm p95 on knot tying)
+                    slow.restart()
+                else:
+                    slow.update(self._clock, self._time[best], self._var[best], s.max_rate, dt)
+                    enough = slow.count >= 8 and slow.seconds >= SLOW_TAKEOVER * s.tempo_window
+                    if enough and slow.rate >= SLOW_MIN_RATE:
+                        self._tempo.reset(slow.rate)
         self._rate = self._tempo.rate
         self._demo = best
         tau = float(self.durations[best])
