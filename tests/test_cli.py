@@ -652,3 +652,41 @@ def test_fit_says_it_resampled_a_fast_recording(tmp_path, capsys):
     assert "resampled 2 of 2" not in capsys.readouterr().err
     assert load(tmp_path / "m.npz").sample_period == pytest.approx(0.008)
     assert load(tmp_path / "k.npz").sample_period == pytest.approx(0.001)
+
+
+def test_evaluate_replays_your_demonstrations_as_simulated_operators(files, tmp_path, capsys):
+    # --replay: one model on all the demonstrations, the built-in suite's operators performing them
+    tiny, _, _ = files
+    demos, _ = demos_file(tmp_path, (500, 520, 510))  # 5 s each: long enough for every operator's pauses
+    out_json = tmp_path / "replay.json"
+    status, out, err = main(
+        capsys, "evaluate", "--demos", demos, "--replay", "--seed", "3", "--switch-cost", "30", "--json", out_json
+    )
+    assert status == 0, err
+    assert out.startswith(f"## Your demonstrations ({demos}) replayed by simulated operators at 500 Hz, in-sample")
+    result = json.loads(out_json.read_text())["replay"]
+    assert result["seed"] == 3 and result["protocol"].startswith("in-sample replays")
+    names = ("steady", "slow-pauses", "fast", "wander", "noisy", "intent-change", "hard")
+    assert set(result["executions"]) == set(names) and not result["skipped"]
+    labels = read_demonstrations(demos).labels
+    assert {e["demo"] for e in result["executions"].values()} == set(labels)  # the operators cycle through the set
+    rows = [line for line in out.splitlines() if line.startswith("| ") and not line.startswith("| execution")]
+    for name in names:
+        for variant in ("coarm", "paper-speed-law", "no-speed-adaptation", "pose-at-phase"):
+            assert any(line.startswith(f"| {name} | {variant} |") for line in rows), (name, variant)
+            m = result["suite"][variant][name]
+            assert np.isfinite(m["position_error_mm"]["p95"]) and m["ticks"] > 0
+    assert "coarm evaluate: fitting on all 3 demonstrations" in err
+    assert result["settings"]["recognition"]["switch_cost"] == 30.0  # settings go to the model it fits
+    # recordings too short for an operator's pauses: that operator is left out, saying why
+    status, out, err = main(capsys, "evaluate", "--demos", tiny, "--replay", "--json", out_json)
+    assert status == 0, err
+    result = json.loads(out_json.read_text())["replay"]
+    assert "slow-pauses" in result["skipped"] and "slow-pauses" not in result["executions"] and result["executions"]
+    assert any(
+        line.startswith("coarm evaluate: slow-pauses left out: demo-1: pauses need 0.2 s of motion") for line in err
+    )
+    # without --demos there is nothing to replay
+    status, out, err = main(capsys, "evaluate", "--replay", "--json", tmp_path / "r.json")
+    assert "--replay replays your demonstrations: give --demos DEMOS" in assert_error(status, err, tmp_path / "r.json")
+    assert out == ""

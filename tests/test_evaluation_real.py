@@ -16,6 +16,7 @@ from coarm.evaluation import (
     format_held_out,
     mean_pose_baseline,
     nearest_sample_baseline,
+    read_jigsaws_task,
     scale_report,
     summarize_held_out,
 )
@@ -236,3 +237,22 @@ def test_jigsaws_with_one_trial_is_one_clear_error(tmp_path):
     folder, _ = _task_folder(tmp_path, users=("D",), trials=1, task="Suturing")
     with pytest.raises(InputError, match="at least two trials, found 1"):
         evaluate_jigsaws(folder, scale=False)
+
+
+def test_a_slow_operator_on_real_suturing_keeps_pace_after_its_pauses():
+    # The built-in suite's slow operator (0.5x, two pauses) performing a recorded suturing trial, in-sample.
+    # A surgeon's right tool moves slower than tempo_speed (2 cm/s) about two thirds of the time, and the
+    # 0.5 s tempo fit held a pause's rate of zero until faster motion came: 6.2 mm p95 here, and on knot
+    # tying 12.5 mm, 1 demonstration second behind for 20 s. Slow motion, fitted over 2 s, sets the rate
+    # where nothing faster comes: 1.8 mm.
+    from coarm.evaluation import evaluate_replays
+    from coarm.scenarios import standard_executions
+
+    demos = read_jigsaws_task(shared_data("jigsaws", "Suturing"))
+    executions = standard_executions(demos)
+    assert executions["slow-pauses"].paused.any()
+    r = evaluate_replays(demos, Settings().replace(database__orientation_weight=0.01), variants={"coarm": {}})
+    m = r["suite"]["coarm"]["slow-pauses"]
+    assert m["position_error_mm"]["p95"] < 4.0, m["position_error_mm"]
+    assert m["overtake_max"] < 0.01 and m["pause_speed_mm_s"]["max"] < 2.0
+    assert r["executions"]["slow-pauses"]["demo"] == demos[1].label and not r["skipped"]

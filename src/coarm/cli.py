@@ -384,6 +384,13 @@ def _evaluate_args(p):
         help="evaluate on your own demonstrations instead of the built-in suite (anything coarm fit reads): "
         "leave-one-demonstration-out, each model fitted with coarm fit's settings and the options below",
     )
+    p.add_argument(
+        "--replay",
+        action="store_true",
+        help="--demos: instead of leaving one out, fit on all and replay them as the built-in suite's simulated "
+        "operators (slow with pauses, fast, wandering, noisy, an intent change; --seed seeds them) at 500 Hz, "
+        "against each replayed recording's follower at the operator's true phase",
+    )
     from .io import READERS
 
     p.add_argument("--format", default="auto", choices=["auto", *sorted(READERS)],
@@ -415,6 +422,8 @@ def _evaluate_run(args):
     if args.plots:
         check_output(args.plots, folder=True)
     if not args.demos:
+        if args.replay:
+            raise CoarmError("--replay replays your demonstrations: give --demos DEMOS")
         given = [name for name in _READER_OPTIONS if getattr(args, name) is not None]
         if given or args.format != "auto":
             flag = "--" + (given[0].replace("_", "-") if given else "format")
@@ -479,6 +488,8 @@ def _evaluate_own(args):
 
     settings = _settings_from(args)  # refused before the recordings are read
     demos = _read_demos(args)
+    if args.replay:
+        return _evaluate_replays(args, demos, settings)
     if len(demos) < 2:
         raise CoarmError(f"{args.demos}: a held-out evaluation needs at least two demonstrations, found {len(demos)}")
     _say("evaluate", f"{len(demos)} demonstrations, {demos.n_samples} samples: each held out in turn")
@@ -491,6 +502,24 @@ def _evaluate_own(args):
     print("```")
     if args.json:
         _write_json(args.json, {"demos": result})
+        _say("evaluate", f"wrote {args.json}")
+    return 0
+
+
+def _evaluate_replays(args, demos, settings):
+    """``coarm evaluate --demos --replay``: the simulated operators on the user's recordings, in-sample."""
+    from . import evaluation
+
+    _say("evaluate", f"{len(demos)} demonstrations, {demos.n_samples} samples: replayed by simulated operators")
+    result = evaluation.evaluate_replays(
+        demos, settings, seed=args.seed, progress=lambda text: _say("evaluate", text), source=args.demos
+    )
+    print(f"## Your demonstrations ({args.demos}) replayed by simulated operators at 500 Hz, in-sample\n")
+    print(", ".join(f"{name}: {e['demo']} ({e['duration_s']:.0f} s)" for name, e in result["executions"].items()))
+    print()
+    print(evaluation.suite_table(result["suite"]))
+    if args.json:
+        _write_json(args.json, {"replay": result})
         _say("evaluate", f"wrote {args.json}")
     return 0
 

@@ -265,10 +265,10 @@ def evaluate_suite(model, demos, executions=None, variants=None, progress=None):
             runs[variant][name] = run
             results[variant][name] = score_run(demos, execution, run)
             if progress is not None:
-                m = results[variant][name]
+                pos = results[variant][name]["position_error_mm"]  # None where nothing is scored (under 0.5 s)
                 progress(
-                    f"{variant:>20} {name:<14} position error median {m['position_error_mm']['median']:.2f} mm, "
-                    f"p95 {m['position_error_mm']['p95']:.2f} mm"
+                    f"{variant:>20} {name:<14} position error median {_fmt(pos['median'])} mm, "
+                    f"p95 {_fmt(pos['p95'])} mm"
                 )
     return results, runs
 
@@ -1149,6 +1149,17 @@ OWN_VARIANTS = {
 }
 
 
+def _describe_set(demos, source):
+    """The ``data`` entry of a result: where the demonstrations came from, their arms and size."""
+    return {
+        "path": source,
+        "leaders": list(demos.task.leaders),
+        "followers": list(demos.task.followers),
+        "demonstrations": len(demos),
+        "samples": int(demos.n_samples),
+    }
+
+
 def evaluate_demonstrations(demos, settings=None, variants=None, rate=None, max_seconds=None, progress=None,
                             source=None):  # fmt: skip
     """Leave-one-demonstration-out on any demonstration set: how coarm would follow a new execution.
@@ -1206,13 +1217,7 @@ def evaluate_demonstrations(demos, settings=None, variants=None, rate=None, max_
         fit_seconds[held.label] = recs[0].pop("fit_seconds")
         records += recs
     return {
-        "data": {
-            "path": source,
-            "leaders": list(demos.task.leaders),
-            "followers": list(demos.task.followers),
-            "demonstrations": len(demos),
-            "samples": int(demos.n_samples),
-        },
+        "data": _describe_set(demos, source),
         "protocol": "leave-one-demonstration-out; every tick of every held-out demonstration; errors against its "
         f"recorded {', '.join(demos.task.followers)} pose at that tick (position mm, full rotation angle degrees), "
         "ticks pooled per demonstration and overall",
@@ -1222,6 +1227,82 @@ def evaluate_demonstrations(demos, settings=None, variants=None, rate=None, max_
         "trials": _json_records(records),
         "fit_seconds": fit_seconds,
         "latency": {m: _latency(records, m) for m in variants},
+    }
+
+
+def evaluate_replays(demos, settings=None, seed=0, rate=500.0, variants=None, progress=None, source=None):
+    """The built-in suite's simulated operators replayed on any demonstrations: how coarm follows real motion.
+
+    One model is fitted to all the demonstrations, and the operators of
+    :func:`coarm.scenarios.standard_profiles` (steady; slow with pauses; fast;
+    a wandering tempo; sensor noise; a change of intent; all at once) perform
+    them, cycling through the set: each leader stream is a recorded leader
+    motion time-warped by the operator (interpolated to ``rate``), and the
+    ground truth is the same recording's follower at the operator's true phase.
+    Unlike :func:`evaluate_demonstrations` (a new execution, held out) this
+    asks whether coarm keeps pace with motion it was shown, at other speeds,
+    with pauses and noise: on real recordings, where motion is slower, jerkier
+    and less repeatable than the built-in task's.
+
+    Parameters
+    ----------
+    demos : DemonstrationSet
+    settings : Settings, optional
+        Default ``Settings()`` (what ``coarm fit`` uses).
+    seed : int
+        Seed of the simulated operators.
+    rate : float
+        Control rate of the leader streams, Hz.
+    variants : dict of str to dict, optional
+        Follower settings changes per variant; default :data:`VARIANTS` (coarm and its ablations).
+    progress : callable, optional
+        ``progress(text)``.
+    source : str, optional
+        Where the demonstrations came from (for the result's ``data``).
+
+    Returns
+    -------
+    dict
+        JSON-able: ``data``, ``protocol``, ``settings``, ``seed``, ``rate``,
+        ``executions`` (per execution: the demonstration replayed, seconds),
+        ``skipped`` (operators the recordings cannot host, and why: e.g. a pause
+        needs 0.2 s of motion either side) and ``suite``
+        (``{variant: {execution: metrics}}``, :func:`score_run`).
+
+    Raises
+    ------
+    InputError
+        No operator can perform the demonstrations.
+    """
+    from .model import fit
+    from .scenarios import standard_executions
+
+    if progress is not None:
+        progress(f"fitting on all {len(demos)} demonstrations")
+    model = fit(demos, settings)
+    skipped = {}
+    executions = standard_executions(demos, seed=seed, rate=rate, skipped=skipped)
+    if progress is not None:
+        for name, why in skipped.items():
+            progress(f"{name} left out: {why}")
+    if not executions:
+        raise InputError(f"{source or 'demonstrations'}: no simulated operator can perform these demonstrations "
+                         f"({'; '.join(f'{k}: {v}' for k, v in skipped.items())})")  # fmt: skip
+    results, _ = evaluate_suite(model, demos, executions, variants, progress)
+    return {
+        "data": _describe_set(demos, source),
+        "protocol": "in-sample replays: one model fitted to every demonstration; simulated operators (coarm.scenarios."
+        "standard_profiles) perform them; errors against the replayed demonstration's follower at the operator's "
+        "true phase, leaving out the first 0.5 s and the 2.5 s after an intent change",
+        "settings": model.settings.to_dict(),
+        "seed": int(seed),
+        "rate": float(rate),
+        "executions": {
+            name: {"demo": demos[int(e.demo[0])].label, "duration_s": float(e.t[-1] - e.t[0])}
+            for name, e in executions.items()
+        },
+        "skipped": skipped,
+        "suite": results,
     }
 
 

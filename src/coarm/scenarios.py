@@ -1266,7 +1266,7 @@ def standard_profiles(demos):
     }
 
 
-def standard_executions(demos, seed=0, rate=500.0):
+def standard_executions(demos, seed=0, rate=500.0, skipped=None):
     """The standard execution suite (see :func:`standard_profiles`), seeded.
 
     Parameters
@@ -1277,6 +1277,11 @@ def standard_executions(demos, seed=0, rate=500.0):
     seed : int
     rate : float
         Control rate, Hz.
+    skipped : dict, optional
+        Given, an operator these demonstrations cannot host (a pause where the
+        leader dwells, or with less than the ramp's motion around it: a
+        recording shorter than a second or so) is left out, and
+        ``skipped[name]`` says why; otherwise that is a :class:`SettingsError`.
 
     Returns
     -------
@@ -1295,7 +1300,12 @@ def standard_executions(demos, seed=0, rate=500.0):
         if profile.switch_to is not None and len(demos) < 2:
             continue
         sub_seed = int(np.random.SeedSequence([int(seed), i]).generate_state(1)[0])
-        out[name] = simulate_operator(demos, j, profile, rate=rate, seed=sub_seed, name=name)
+        try:
+            out[name] = simulate_operator(demos, j, profile, rate=rate, seed=sub_seed, name=name)
+        except SettingsError as e:
+            if skipped is None:
+                raise
+            skipped[name] = f"{demos[j].label}: {e}"
     return out
 
 
