@@ -1623,7 +1623,7 @@ class TempoRegression:
     )  # fmt: skip
 
     def __init__(self, size, span=math.inf, standstill_rate=0.0, resume=math.inf):
-        self.size = max(int(size), 8)
+        self.size = max(int(size), _MIN_FIT)
         self.span = float(span)
         self.standstill_rate = float(standstill_rate)
         self.resume = float(resume)
@@ -1634,9 +1634,9 @@ class TempoRegression:
         self.reset(0.0)
 
     @property
-    def count(self):
-        """int: measurements in the fit."""
-        return self._n
+    def fitted(self):
+        """bool: the rate is the slope of the measurements in the fit (there are the 8 a slope needs)."""
+        return self._n >= _MIN_FIT
 
     @property
     def seconds(self):
@@ -1684,7 +1684,7 @@ class TempoRegression:
         self._n += 1
         while self._n > 8 and fit[6] > self.span:  # more motion than the span: the oldest leave too
             self._drop_oldest()
-        rate = _slope(fit) if self._n >= 8 else None
+        rate = _slope(fit) if self._n >= _MIN_FIT else None
         if rate is not None and rate < self.standstill_rate and self.standstill_rate > 0.0:
             moving[:] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # standing still: the motion starts after this
         self._since += 1
@@ -1724,6 +1724,10 @@ class TempoRegression:
         self._fit[:] = _sums(x, y, w, d)  # in place: update holds the lists
         self._moving[:] = _sums(x[k:], y[k:], w[k:], d[k:])
         self._since = 0
+
+
+#: Fewest measurements a tempo slope is fitted to.
+_MIN_FIT = 8
 
 
 def _sums(x, y, w, d):
@@ -2010,6 +2014,39 @@ class Recognizer:
         np.maximum(self._limit, self._own, out=self._limit)
         self._limit += lead
 
+    def _restart_tempo(self, *fits):
+        """Forget the measurements of ``fits`` and of the slow-motion fits (the rates stay)."""
+        for fit in (*fits, self._slow, self._slow_recent):
+            fit.restart()
+
+    def _measure_tempo(self, best, dt):
+        """Fit what the leader's pose says about the time, whatever the prior, into the tempo.
+
+        Precise where the demonstrated leader moves, nothing inside a dwell
+        (whose samples all look alike).
+        """
+        s = self.settings
+        wall, demo, variance = self._clock, self._time[best], self._var[best]
+        if self._speed[best] >= s.tempo_speed:
+            self._tempo.update(wall, demo, variance, s.max_rate, dt)
+            self._restart_tempo()
+            return
+        # slower motion times the operator less precisely per sample, and near a dwell noise biases it
+        # towards the dwell: it counts only where it goes on for a while with nothing faster (a slow
+        # manipulation, not the slow end of a reach) and shows motion, then it sets the rate and the fast
+        # fit's measurements, from before, go
+        slow, recent = self._slow, self._slow_recent
+        recent.update(wall, demo, variance, s.max_rate, dt)
+        if recent.fitted and recent.rate < SLOW_MIN_RATE:
+            # a standstill: the slow motion is timed from where it ends (its zeros held in a fit four times
+            # as long had set a quarter of the rate after a 2 s pause in slow motion, and it stuck through
+            # the slow stretch that followed: 11 mm p95 on knot tying)
+            slow.restart()
+            return
+        slow.update(wall, demo, variance, s.max_rate, dt)
+        if slow.fitted and slow.seconds >= SLOW_TAKEOVER * s.tempo_window and slow.rate >= SLOW_MIN_RATE:
+            self._tempo.reset(slow.rate)
+
     def _update(self, window, dt, elapsed):
         s = self.settings
         res = self.search._search(window)  # the window is ours: finite, of the right shape
@@ -2055,33 +2092,9 @@ class Recognizer:
         # the tempo is demonstration seconds per wall second: its clock runs unclamped across gaps
         self._clock += elapsed
         if r.switched or r.jumped or self._run[best] < 0:
-            self._tempo.restart()
-            self._slow.restart()
-            self._slow_recent.restart()
+            self._restart_tempo(self._tempo)
         elif self._var[best] < math.inf:
-            # what the leader's pose says about the time, whatever the prior: precise where the
-            # demonstrated leader moves, nothing inside a dwell (whose samples all look alike)
-            if self._speed[best] >= s.tempo_speed:
-                self._tempo.update(self._clock, self._time[best], self._var[best], s.max_rate, dt)
-                self._slow.restart()
-                self._slow_recent.restart()
-            else:
-                # slower motion times the operator less precisely per sample, and near a dwell noise
-                # biases it towards the dwell: it counts only where it goes on for a while with nothing
-                # faster (a slow manipulation, not the slow end of a reach) and shows motion, then it sets
-                # the rate and the fast fit's measurements, from before, go
-                slow, recent = self._slow, self._slow_recent
-                recent.update(self._clock, self._time[best], self._var[best], s.max_rate, dt)
-                if recent.count >= 8 and recent.rate < SLOW_MIN_RATE:
-                    # a standstill: the slow motion is timed from where it ends (its zeros held in a fit
-                    # four times as long had set a quarter of the rate after a 2 s pause in slow motion,
-                    # and it stuck through the slow stretch that followed: 11 mm p95 on knot tying)
-                    slow.restart()
-                else:
-                    slow.update(self._clock, self._time[best], self._var[best], s.max_rate, dt)
-                    enough = slow.count >= 8 and slow.seconds >= SLOW_TAKEOVER * s.tempo_window
-                    if enough and slow.rate >= SLOW_MIN_RATE:
-                        self._tempo.reset(slow.rate)
+            self._measure_tempo(best, dt)
         self._rate = self._tempo.rate
         self._demo = best
         tau = float(self.durations[best])
