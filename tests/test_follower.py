@@ -296,6 +296,25 @@ def test_a_leader_held_millimetres_off_does_not_skip_the_follower_ahead_with_a_r
     assert ahead[0.0] > 0.05  # the default (no bound) still skips: the case the setting is for
 
 
+def test_sensor_noise_where_two_demonstrations_leader_paths_coincide():
+    # seed 5's rings 1 and 2 share the leader's path to the handover to within 0.8 mm; under 0.5 mm of
+    # sensor noise the node score (a window score against node centroids) favoured the wrong ring by
+    # ~3 units an update while the right ring's samples were nearer (1.1 against 1.8 mm), and the wrong
+    # ring took over at 8.1 s: 24.6 mm p95 position error. Charged the chosen samples' own distance
+    # between demonstrations too, the right ring stays recognized
+    demos = peg_transfer(seed=5)
+    e = standard_executions(demos, seed=5)["noisy"]
+    keep = e.t < 16.0
+    t = e.t[keep]
+    run = fit(demos).follower().run(t, e.states[keep])
+    check_output(run, t)
+    # the rings are told apart where their paths part (distinct_mask leaves the shared stretch unscored,
+    # so recognition_accuracy never saw this); from 9 s on the right ring, every tick (it was wrong from 8.1 s)
+    assert np.all(run.recognized_demo[t >= 9.0] == e.demo[keep][t >= 9.0])
+    err = np.linalg.norm(run.states[:, :3] - e.follower_state()[keep][:, :3], axis=1)
+    assert np.percentile(err[t > 0.5], 95) <= 0.005  # 1.5 mm; 21.7 mm on the wrong ring
+
+
 def test_dropped_ticks(follower, steady, clean):
     e, t, states = steady
     keep = np.ones(len(t), bool)

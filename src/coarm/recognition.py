@@ -1364,6 +1364,14 @@ def _track_reference(
     # noise, the motion model places the phase, not the noise
     penalty = np.maximum(e - tolerance, 0.0) + _IN_TOLERANCE_WEIGHT * np.minimum(e, tolerance)
     select = base + node_score - kd * penalty
+    # the track's score, between demonstrations, charges the chosen run's distance beyond the best match
+    # of any demonstration, discounted alike: the node score is a window score against node centroids, and
+    # where two demonstrations' leader paths coincide it may favour the one whose samples are farther
+    if len(ds):
+        e_all = ds - float(np.min(out_near))
+        across = np.maximum(e_all - tolerance, 0.0) + _IN_TOLERANCE_WEIGHT * np.minimum(e_all, tolerance)
+    else:
+        across = ds
     order = np.lexsort((idx, -select, demo))  # per demo: best first, ties to the earlier run
     order = order[select[order] > -np.inf]  # candidates no move may reach are none
     first = np.ones(len(order), bool)
@@ -1378,7 +1386,7 @@ def _track_reference(
         d = demo[k]
         r = idx[k]
         out_run[d] = r
-        out_v[d] = base[k] + node_score[k]
+        out_v[d] = base[k] + node_score[k] - kd * across[k]
         out_jumped[d] = reenter[k] > cont[k]
         out_t[d] = lo[k] if out_jumped[d] else at[k]
         dwell = run_hi[r] - run_lo[r] > 2.0 * period
@@ -1426,8 +1434,12 @@ def _track_kernel(
 
     For every demonstration ``d`` it picks the candidate run (a run of ``d`` in a
     kept last-level node) that maximizes the track's score plus the node's
-    window score, less the run's distance beyond the demonstration's best match;
-    the track's score either continues from the last update, with a Gaussian
+    window score, less the run's distance beyond the demonstration's best match
+    (within ``tolerance`` discounted to ``_IN_TOLERANCE_WEIGHT``); the new track
+    score is that sum less the run's distance beyond the best match of any
+    demonstration, discounted alike, so that between demonstrations whose
+    leader paths coincide the nearer samples win, not the nearer node centroid.
+    The track's score either continues from the last update, with a Gaussian
     cost for the run's time off the time predicted at the operator's rate
     (``sigma_f`` ahead, ``sigma_b`` behind, each widened by ``growth`` per second
     the track has spent where the pose cannot time it, ``t_blind``), or
@@ -1476,6 +1488,10 @@ def _track_kernel(
             d = run_demo[r]
             if ds < out_near[d]:
                 out_near[d] = ds
+    nearest = np.inf
+    for d in range(n_demos):
+        if out_near[d] < nearest:
+            nearest = out_near[d]
     for d in range(n_demos):
         # out_blind holds, until the end, whether the leader still matches the pose of the run the track
         # was in: then the rest of a dwell may not be skipped
@@ -1519,6 +1535,11 @@ def _track_kernel(
                 select[d] = sel
                 out_run[d] = r
                 out_v[d] = base + score
+                # charged across demonstrations too, discounted alike (see _track_reference)
+                e_all = run_dist[r] - nearest
+                out_v[d] -= kd * (
+                    (e_all - tolerance if e_all > tolerance else 0.0) + _IN_TOLERANCE_WEIGHT * min(e_all, tolerance)
+                )
                 out_jumped[d] = entry > cont
                 out_t[d] = run_lo[r] if entry > cont else at
                 out_late[d] = run_hi[r] if run_hi[r] - run_lo[r] > 2.0 * period else out_t[d]
@@ -1545,14 +1566,11 @@ def _track_kernel(
             out_speed[d] = 0.0
         if out_v[d] > top:
             top = out_v[d]
-    nearest = np.inf
     for d in range(n_demos):
         if top > -np.inf:
             out_v[d] -= top
         if out_v[d] < 2.0 * jump:
             out_v[d] = 2.0 * jump
-        if out_near[d] < nearest:
-            nearest = out_near[d]
     best = current  # only once every score is final: comparing with one not yet shifted broke ties
     for d in range(n_demos):
         if out_v[d] > out_v[best]:
@@ -1845,8 +1863,12 @@ class Recognizer:
     than any such lead (README, *Follower*). The recognized demonstration
     is the best track: it changes only when another one has gathered
     ``switch_cost`` more evidence, consecutive windows being linked through the
-    tracks. Inside a node, sample distances within ``match_tolerance`` of the
-    best count as equal, so in a demonstrated dwell, where the leader's pose
+    tracks. A track gains the window's node score less ``distance_weight``
+    times the chosen sample's distance beyond the best match of any
+    demonstration: where two demonstrations' leader paths coincide, a node
+    mean can favour the one whose samples are farther from the leader. Inside
+    a node, sample distances within ``match_tolerance`` of the best count as
+    equal (here and between demonstrations), so in a demonstrated dwell, where the leader's pose
     cannot tell the time, the motion model advances the phase with elapsed time,
     at most to the end of the dwell, where the samples of the next motion no
     longer match a leader that has not moved.
