@@ -654,6 +654,30 @@ def test_fit_says_it_resampled_a_fast_recording(tmp_path, capsys):
     assert load(tmp_path / "k.npz").sample_period == pytest.approx(0.001)
 
 
+def test_evaluate_offsets_replays_your_demonstrations_with_the_leader_shifted(tmp_path, capsys):
+    demos, _ = demos_file(tmp_path, (500, 520, 510))  # 5 s each
+    out_json = tmp_path / "offsets.json"
+    status, out, err = main(capsys, "evaluate", "--demos", demos, "--offsets", "1,30", "--json", out_json)
+    assert status == 0, err
+    assert out.startswith(f"## {demos}: every demonstration at 1x (500 Hz), the leader shifted by a constant offset")
+    rows = [line for line in out.splitlines() if line.startswith("| ") and not line.startswith("| leader offset")]
+    assert [row.split(" | ")[0] for row in rows] == ["| 0", "| 1", "| 30"]
+    result = json.loads(out_json.read_text())["offsets"]
+    assert len(result["runs"]) == 3 * (1 + 2 * 6) and result["data"]["path"] == str(demos)
+    assert "coarm evaluate: 3 demonstrations, 1530 samples: replayed with the leader shifted by 1, 30 mm" in err[0]
+    # one line and no JSON for what cannot run
+    for args, words in (
+        (["--offsets", "2,x"], "--offsets: '2,x' is not a comma-separated list of millimetres"),
+        (["--offsets", "-1"], "--offsets: -1 mm is not an offset: each must be above 0 and below 1000 mm"),
+        (["--offsets", "2", "--replay"], "--offsets replays the demonstrations shifted: not with --replay"),
+    ):
+        status, out, err = main(capsys, "evaluate", "--demos", demos, *args, "--json", tmp_path / "bad.json")
+        assert words in assert_error(status, err, tmp_path / "bad.json"), err
+        assert out == ""
+    status, out, err = main(capsys, "evaluate", "--offsets", "2", "--quick", "--json", tmp_path / "bad.json")
+    assert "not with --quick" in assert_error(status, err, tmp_path / "bad.json")
+
+
 def test_evaluate_replays_your_demonstrations_as_simulated_operators(files, tmp_path, capsys):
     # --replay: one model on all the demonstrations, the built-in suite's operators performing them
     tiny, _, _ = files

@@ -391,6 +391,13 @@ def _evaluate_args(p):
         "operators (slow with pauses, fast, wandering, noisy, an intent change; --seed seeds them) at 500 Hz, "
         "against each replayed recording's follower at the operator's true phase",
     )
+    p.add_argument(
+        "--offsets",
+        metavar="MM",
+        help="instead of the suite, replay every demonstration (the built-in ones, or --demos) at 1x with the "
+        "leader shifted by each of these offsets along +-x, +-y and +-z (millimetres, comma-separated, e.g. "
+        "2,5,10,15): how large a calibration error the follower survives",
+    )
     from .io import READERS
 
     p.add_argument("--format", default="auto", choices=["auto", *sorted(READERS)],
@@ -421,6 +428,13 @@ def _evaluate_run(args):
         check_output(args.json, inputs=[p for p in (args.jigsaws, args.peeling, args.demos) if p])
     if args.plots:
         check_output(args.plots, folder=True)
+    offsets = _parse_offsets(args.offsets) if args.offsets is not None else None
+    if offsets is not None:
+        others = [flag for flag, given in (("--replay", args.replay), ("--jigsaws", args.jigsaws),
+                                           ("--peeling", args.peeling), ("--plots", args.plots),
+                                           ("--quick", args.quick)) if given]  # fmt: skip
+        if others:
+            raise CoarmError(f"--offsets replays the demonstrations shifted: not with {others[0]}")
     if not args.demos:
         if args.replay:
             raise CoarmError("--replay replays your demonstrations: give --demos DEMOS")
@@ -442,7 +456,11 @@ def _evaluate_run(args):
             raise CoarmError(
                 f"--demos evaluates your demonstrations instead of the built-in suite: not with {others[0]}"
             )
-        return _evaluate_own(args)
+        return _evaluate_own(args, offsets)
+    if offsets is not None:
+        from .scenarios import peg_transfer
+
+        return _evaluate_offsets(args, peg_transfer(seed=args.seed), None, offsets, "built-in peg transfer")
     real = {}
     if args.jigsaws:
         real["jigsaws"] = evaluation.read_jigsaws_task(args.jigsaws)
@@ -482,12 +500,45 @@ def _evaluate_run(args):
     return 0
 
 
-def _evaluate_own(args):
+def _parse_offsets(text):
+    """``--offsets 2,5,10``: a tuple of millimetres, or one line saying what is wrong."""
+    from . import evaluation
+
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise CoarmError(f"--offsets: {text!r} is not a comma-separated list of millimetres (e.g. 2,5,10,15)") from None
+    try:
+        return evaluation._check_offsets(values)
+    except CoarmError as e:
+        raise CoarmError(f"--{e}") from None
+
+
+def _evaluate_offsets(args, demos, settings, offsets, source):
+    """``coarm evaluate --offsets``: every demonstration replayed with the leader shifted."""
+    from . import evaluation
+
+    _say("evaluate", f"{len(demos)} demonstrations, {demos.n_samples} samples: replayed with the leader shifted by "
+                     f"{', '.join(f'{v:g}' for v in offsets)} mm along +-x, +-y, +-z")  # fmt: skip
+    result = evaluation.evaluate_offsets(
+        demos, offsets, settings, seed=args.seed, progress=lambda text: _say("evaluate", text), source=source
+    )
+    print(f"## {source}: every demonstration at 1x (500 Hz), the leader shifted by a constant offset\n")
+    print(evaluation.offsets_table(result["summary"]))
+    if args.json:
+        _write_json(args.json, {"offsets": result})
+        _say("evaluate", f"wrote {args.json}")
+    return 0
+
+
+def _evaluate_own(args, offsets=None):
     """``coarm evaluate --demos``: leave-one-demonstration-out on the user's recordings."""
     from . import evaluation
 
     settings = _settings_from(args)  # refused before the recordings are read
     demos = _read_demos(args)
+    if offsets is not None:
+        return _evaluate_offsets(args, demos, settings, offsets, args.demos)
     if args.replay:
         return _evaluate_replays(args, demos, settings)
     if len(demos) < 2:

@@ -13,6 +13,8 @@
   pick instead: a flat nearest-neighbour lookup over all samples, an HMM over
   the last level's nodes (hmmlearn), the paper's memoryless hierarchical search
   (with its brute-force enumeration as well).
+* :func:`evaluate_offsets` replays every demonstration with the leader shifted
+  by a constant offset (a calibration error) and scores what the follower did.
 
 Where the leader's pose cannot tell the phase (a demonstrated dwell: the leader
 holds still while the follower works) the leader phase error is reported
@@ -1304,6 +1306,138 @@ def evaluate_replays(demos, settings=None, seed=0, rate=500.0, variants=None, pr
         "skipped": skipped,
         "suite": results,
     }
+
+
+#: Leader offsets of :func:`evaluate_offsets` by default, millimetres (a calibration error of a few mm to 1.5 cm).
+OFFSETS_MM = (2.0, 5.0, 10.0, 15.0)
+
+
+def _check_offsets(offsets_mm):
+    """The offsets as a tuple of floats (mm), or :class:`InputError`: finite, positive, below 1 m."""
+    try:
+        values = tuple(float(v) for v in offsets_mm)
+    except (TypeError, ValueError):
+        raise InputError(f"offsets: {offsets_mm!r} is not a list of millimetres") from None
+    if not values:
+        raise InputError("offsets: give at least one offset, in millimetres")
+    for v in values:
+        if not (math.isfinite(v) and 0.0 < v < 1000.0):
+            raise InputError(f"offsets: {v:g} mm is not an offset: each must be above 0 and below 1000 mm")
+    return values
+
+
+def evaluate_offsets(demos, offsets_mm=OFFSETS_MM, settings=None, rate=500.0, seed=0, progress=None, source=None):
+    """Every demonstration replayed at 1x with its leader shifted by a constant offset: a calibration error.
+
+    One model is fitted to all the demonstrations; each one is performed by a
+    steady 1x operator (:class:`coarm.scenarios.OperatorProfile` defaults) and
+    replayed once as it is and once per offset along +x, -x, +y, -y, +z and -z
+    of the leader frame (every leader arm shifted alike, orientation as
+    recorded), against the demonstrated follower at the operator's true phase
+    (:func:`score_run`). The follower's target does not move with the offset:
+    a leader off by a few millimetres should still get the follower's task done.
+
+    Parameters
+    ----------
+    demos : DemonstrationSet
+    offsets_mm : sequence of float
+        Offsets, millimetres (each above 0 and below 1000); default :data:`OFFSETS_MM`.
+    settings : Settings, optional
+        Default ``Settings()`` (what ``coarm fit`` uses).
+    rate : float
+        Control rate of the leader streams, Hz.
+    seed : int
+        Seed of the simulated operator.
+    progress : callable, optional
+        ``progress(text)``.
+    source : str, optional
+        Where the demonstrations came from (for the result's ``data``).
+
+    Returns
+    -------
+    dict
+        JSON-able: ``data``, ``protocol``, ``settings``, ``rate``, ``runs``
+        (one per demonstration, offset and direction: ``demo``, ``offset_mm``,
+        ``direction``, ``position_error_mm`` ``{median, p95, max, n}``,
+        ``overtake_max``, ``holding_fraction``, ``final_phase``: the follower's
+        phase at the last tick, where the operator's is 1: how much of the task
+        it did) and ``summary`` (per offset, 0 for the unshifted replays:
+        ``runs``, ``p95_median_mm``, ``p95_max_mm``, ``overtake_max``,
+        ``holding_fraction`` (mean), ``final_phase_median``, ``final_phase_min``).
+
+    Raises
+    ------
+    InputError
+        Offsets that are not positive millimetres below 1 m.
+    """
+    from .geometry import POSE_SIZE
+    from .model import fit
+    from .scenarios import OperatorProfile, simulate_operator
+
+    offsets = _check_offsets(offsets_mm)
+    if progress is not None:
+        progress(f"fitting on all {len(demos)} demonstrations")
+    model = fit(demos, settings)
+    directions = [(axis, sign, f"{sign_name}{axis_name}") for axis, axis_name in enumerate("xyz")
+                  for sign, sign_name in ((1.0, "+"), (-1.0, "-"))]  # fmt: skip
+    runs = []
+    for j, demo in enumerate(demos):
+        e = simulate_operator(demos, j, OperatorProfile(), rate=rate, seed=seed, name=demo.label)
+        n_leaders = len(e.leaders)
+        cases = [(0.0, None, "none")] + [(mm, (axis, sign), name) for mm in offsets for axis, sign, name in directions]
+        if progress is not None:
+            progress(f"{demo.label}: {len(cases)} replays ({e.duration:.0f} s each)")
+        for mm, shift, name in cases:
+            states = e.states.copy()
+            if shift is not None:
+                axis, sign = shift
+                states[:, [POSE_SIZE * a + axis for a in range(n_leaders)]] += sign * mm * 1e-3
+            run = model.follower().run(e.t, states)
+            m = score_run(demos, e, run)
+            runs.append({
+                "demo": demo.label, "offset_mm": float(mm), "direction": name,
+                "position_error_mm": m["position_error_mm"], "overtake_max": m["overtake_max"],
+                "holding_fraction": m["holding_fraction"], "final_phase": float(run.phase[-1]),
+            })  # fmt: skip
+    summary = {}
+    for mm in (0.0, *offsets):
+        these = [r for r in runs if r["offset_mm"] == mm]
+        p95 = np.array([r["position_error_mm"]["p95"] for r in these])
+        summary[f"{mm:g}"] = {
+            "runs": len(these),
+            "p95_median_mm": float(np.median(p95)),
+            "p95_max_mm": float(np.max(p95)),
+            "overtake_max": float(max(r["overtake_max"] for r in these)),
+            "holding_fraction": float(np.mean([r["holding_fraction"] for r in these])),
+            "final_phase_median": float(np.median([r["final_phase"] for r in these])),
+            "final_phase_min": float(min(r["final_phase"] for r in these)),
+        }
+    return {
+        "data": _describe_set(demos, source),
+        "protocol": "in-sample replays at 1x, the leader shifted by a constant offset along each axis of its frame "
+        "(both signs); errors against the demonstrated follower at the operator's true phase, leaving out the "
+        "first 0.5 s",
+        "settings": model.settings.to_dict(),
+        "rate": float(rate),
+        "runs": runs,
+        "summary": summary,
+    }
+
+
+def offsets_table(summary):
+    """The ``summary`` of :func:`evaluate_offsets` as a Markdown table (one row per offset)."""
+    lines = [
+        "| leader offset (mm) | runs | position err p95, median / max over runs (mm) | ahead max "
+        "| held (mean) | follower phase at the end, median / min |",
+        "|---|---|---|---|---|---|",
+    ]
+    for mm, m in summary.items():
+        lines.append(
+            f"| {mm} | {m['runs']} | {_fmt(m['p95_median_mm'])} / {_fmt(m['p95_max_mm'])} | "
+            f"{_fmt(m['overtake_max'], 4)} | {_fmt(100.0 * m['holding_fraction'], 1)} % | "
+            f"{_fmt(m['final_phase_median'], 3)} / {_fmt(m['final_phase_min'], 3)} |"
+        )
+    return "\n".join(lines)
 
 
 def read_peeling_sequences(path):
