@@ -657,13 +657,16 @@ def test_fit_says_it_resampled_a_fast_recording(tmp_path, capsys):
 def test_evaluate_offsets_replays_your_demonstrations_with_the_leader_shifted(tmp_path, capsys):
     demos, _ = demos_file(tmp_path, (500, 520, 510))  # 5 s each
     out_json = tmp_path / "offsets.json"
-    status, out, err = main(capsys, "evaluate", "--demos", demos, "--offsets", "1,30", "--json", out_json)
+    status, out, err = main(
+        capsys, "evaluate", "--demos", demos, "--offsets", "1,30", "--leader-offset-time", "1.5", "--json", out_json
+    )
     assert status == 0, err
     assert out.startswith(f"## {demos}: every demonstration at 1x (500 Hz), the leader shifted by a constant offset")
     rows = [line for line in out.splitlines() if line.startswith("| ") and not line.startswith("| leader offset")]
     assert [row.split(" | ")[0] for row in rows] == ["| 0", "| 1", "| 30"]
     result = json.loads(out_json.read_text())["offsets"]
     assert len(result["runs"]) == 3 * (1 + 2 * 6) and result["data"]["path"] == str(demos)
+    assert result["settings"]["recognition"]["leader_offset_time"] == 1.5  # the options go to the model it fits
     assert "coarm evaluate: 3 demonstrations, 1530 samples: replayed with the leader shifted by 1, 30 mm" in err[0]
     # one line and no JSON for what cannot run
     for args, words in (
@@ -676,6 +679,9 @@ def test_evaluate_offsets_replays_your_demonstrations_with_the_leader_shifted(tm
         assert out == ""
     status, out, err = main(capsys, "evaluate", "--offsets", "2", "--quick", "--json", tmp_path / "bad.json")
     assert "not with --quick" in assert_error(status, err, tmp_path / "bad.json")
+    # on the built-in demonstrations too, but nothing to read
+    status, out, err = main(capsys, "evaluate", "--offsets", "2", "--leader", "a", "--json", tmp_path / "bad.json")
+    assert "--leader is for what --demos reads" in assert_error(status, err, tmp_path / "bad.json")
 
 
 def test_evaluate_replays_your_demonstrations_as_simulated_operators(files, tmp_path, capsys):

@@ -296,6 +296,26 @@ def test_a_leader_held_millimetres_off_does_not_skip_the_follower_ahead_with_a_r
     assert ahead[0.0] > 0.05  # the default (no bound) still skips: the case the setting is for
 
 
+def test_a_leader_held_5_mm_off_gets_the_task_done_with_the_offset_estimated(peg):
+    # ring-1 replayed 5 mm off in +x (a calibration error): holding still at the shared rest pose while
+    # the follower should place the ring, the leader matches the end of its approach, 4 mm away, better
+    # than the dwell, reads as paused there, and the follower stops at 15.4 s of 22 (75 mm p95 off);
+    # with leader_offset_time the offset is estimated on the way and taken off
+    demos, model = peg
+    e = simulate_operator(demos, 0, OperatorProfile(), rate=500.0)
+    states = e.states.copy()
+    states[:, 0] += 0.005
+    truth = e.follower_state()[:, :3]
+    p95 = {}
+    for lot in (0.0, 1.0):
+        run = model.follower(leader_offset_time=lot).run(e.t, states)
+        check_output(run, e.t)
+        p95[lot] = np.percentile(np.linalg.norm(run.states[:, :3] - truth, axis=1)[e.t > 0.5], 95)
+        if lot:
+            assert run.phase[-1] > 0.99 and np.all(run.status[e.t > 1.0] == FOLLOWING)
+    assert p95[1.0] <= 0.002 < 0.02 < p95[0.0], p95
+
+
 def test_sensor_noise_where_two_demonstrations_leader_paths_coincide():
     # seed 5's rings 1 and 2 share the leader's path to the handover to within 0.8 mm; under 0.5 mm of
     # sensor noise the node score (a window score against node centroids) favoured the wrong ring by

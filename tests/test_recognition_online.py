@@ -782,3 +782,57 @@ def test_slow_motion_times_the_operator_after_a_pause(slow_speed):
     else:  # what the default mends: the rate of the pause, fed forward, holds the follower back
         assert tempo[-1] < 0.1, tempo[-1]
         assert np.median(lag) > 0.5, np.median(lag)
+
+
+# --------------------------------------------------------------------------------------
+# the leader's offset (leader_offset_time): a calibration error estimated online
+
+
+def _shifted_replay(demos, j, offset, rate=125.0):
+    e = simulate_operator(demos, j, OperatorProfile(), rate=rate)
+    states = e.states.copy()
+    states[:, :3] += offset
+    return e, states
+
+
+@pytest.mark.parametrize("offset_mm", [(3.0, -4.0, 2.0), (0.0, 0.0, -6.0), (-7.0, 5.0, 0.0)])
+def test_a_constant_leader_offset_is_estimated_and_taken_off(peg, offset_mm):
+    demos, model = peg
+    offset = np.array(offset_mm) * 1e-3
+    settings = model.settings.recognition.replace(leader_offset_time=1.0)
+    recognizer = Recognizer(model.database, model.sample_period, settings)
+    e, states = _shifted_replay(demos, 0, offset)
+    estimate = np.zeros((len(e.t), 3))
+    for i in range(len(e.t)):
+        recognizer.observe(e.t[i], states[i])
+        estimate[i] = recognizer.leader_offset[0]
+    # once the leader has moved through the reach (its path turns in every direction), the estimate is
+    # the offset to within a millimetre, and stays so to the end; it moves at most match_tolerance per
+    # leader_offset_time (1 mm/s here), so 8.6 mm take 9 s
+    moved = e.t > 12.0
+    err = np.linalg.norm(estimate[moved] - offset, axis=1)
+    assert err.max() < 1e-3, err.max()
+    # off by default: the observations are taken as they come
+    plain = Recognizer(model.database, model.sample_period, model.settings.recognition)
+    for i in range(200):
+        plain.observe(e.t[i], states[i])
+    assert np.all(plain.leader_offset == 0.0)
+    recognizer.reset()
+    assert np.all(recognizer.leader_offset == 0.0)
+
+
+def test_the_offset_estimate_is_bounded_and_a_leader_far_off_is_still_unknown(peg):
+    demos, model = peg
+    settings = model.settings.recognition.replace(leader_offset_time=0.5, leader_offset_max=0.004)
+    recognizer = Recognizer(model.database, model.sample_period, settings)
+    e, states = _shifted_replay(demos, 0, np.array([0.0, 0.0, 0.008]))
+    status = np.zeros(len(e.t), int)
+    norms = np.zeros(len(e.t))
+    sel = (e.t >= 9.0) & (e.t < 10.0)
+    states[sel, 1] += 0.05  # 5 cm away for a second, as to something never demonstrated
+    for i in range(len(e.t)):
+        status[i] = recognizer.observe(e.t[i], states[i]).status
+        norms[i] = np.linalg.norm(recognizer.leader_offset[0])
+    assert norms.max() <= 0.004 + 1e-12 and norms[e.t > 8.0].min() > 0.0039  # held at the bound
+    # the estimate does not follow an excursion: unknown within a tick or two of it, the whole second
+    assert np.all(status[(e.t >= 9.05) & (e.t < 10.0)] == UNKNOWN)

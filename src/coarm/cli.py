@@ -442,6 +442,11 @@ def _evaluate_run(args):
         if given or args.format != "auto":
             flag = "--" + (given[0].replace("_", "-") if given else "format")
             raise CoarmError(f"{flag} is for what --demos reads: give --demos DEMOS")
+        if offsets is not None:  # the built-in demonstrations, fitted with coarm fit's settings and the options
+            from .scenarios import peg_transfer
+
+            settings = _settings_from(args)
+            return _evaluate_offsets(args, peg_transfer(seed=args.seed), settings, offsets, "built-in peg transfer")
         given = _given_settings(args)
         if given:
             flag = _setting_flags(_settings_sections())[next(iter(given))]
@@ -457,10 +462,6 @@ def _evaluate_run(args):
                 f"--demos evaluates your demonstrations instead of the built-in suite: not with {others[0]}"
             )
         return _evaluate_own(args, offsets)
-    if offsets is not None:
-        from .scenarios import peg_transfer
-
-        return _evaluate_offsets(args, peg_transfer(seed=args.seed), None, offsets, "built-in peg transfer")
     real = {}
     if args.jigsaws:
         real["jigsaws"] = evaluation.read_jigsaws_task(args.jigsaws)

@@ -160,6 +160,14 @@ class RecognitionSettings(SettingsBase):
         0.02, "leader farther than this from every demonstrated leader pose is unknown", unit="m", low=0.0,
         low_open=True,
     )  # fmt: skip
+    leader_offset_time: float = setting(
+        0.0, "estimate a constant offset of the leader's positions online (a calibration error): the residual "
+        "of the recognized match, averaged over this long, is taken off every observation (0: off)", unit="s",
+        low=0.0,
+    )  # fmt: skip
+    leader_offset_max: float = setting(
+        0.01, "... and that estimate stays within this distance of zero, per leader arm", unit="m", low=0.0
+    )
     max_gap: float = setting(
         0.25,
         "longest gap between valid leader samples bridged by interpolation; a stream must tick at least "
@@ -1940,6 +1948,9 @@ class Recognizer:
             min(s.tempo_slow_speed, s.tempo_speed),
         )  # fmt: skip
         self._summary = np.zeros(3)
+        # the leader's estimated position offset per arm (leader_offset_time), and scratch for its update
+        self.leader_offset = np.zeros((db.n_arms, 3))
+        self._residual = np.zeros(3)
         self.reset()
         if self.backend == "numba":
             self._warm_up()
@@ -1980,6 +1991,7 @@ class Recognizer:
         self._clock = 0.0
         self._demo = 0
         self._last_grid = -math.inf
+        self.leader_offset[:] = 0.0
 
     def observe(self, t, state):
         """Take one leader observation and update the answer.
@@ -2004,9 +2016,51 @@ class Recognizer:
             return r
         obs = self.observations
         dt = obs.grid_elapsed - self._last_grid if self._last_grid > -math.inf else self.period
-        if self._update(obs.window(), min(dt, self.settings.max_gap), dt):
+        window = obs.window()  # refilled from the ring at every call: ours to correct in place
+        if self.settings.leader_offset_time > 0.0:
+            for a in range(self.leader_offset.shape[0]):
+                window[:, POSE_SIZE * a : POSE_SIZE * a + 3] -= self.leader_offset[a]
+        if self._update(window, min(dt, self.settings.max_gap), dt):
             self._last_grid = obs.grid_elapsed
+            if self.settings.leader_offset_time > 0.0:
+                self._estimate_offset(window[-1], min(dt, self.settings.max_gap))
         return r
+
+    def _estimate_offset(self, y, dt):
+        """Move the leader offset towards the recognized match's residual (``leader_offset_time``).
+
+        The residual of the corrected pose ``y`` to the state of the recognized
+        track's run is what the offset has not yet taken up; an exponential
+        average of it over ``leader_offset_time`` seconds converges on a
+        constant offset across the leader's path (along the path an offset
+        reads as a timing error, so it shows where the path turns) and averages
+        the sensor noise away. Each residual counts at most ``match_tolerance``
+        long (a robust average: beyond it a residual is as likely a track lagging
+        a leader that resumes), so the estimate moves at most
+        ``match_tolerance`` per ``leader_offset_time``. Not after a switch or
+        jump (the match may be the old one's), nor past ``leader_offset_max``:
+        a leader that wanders off the demonstrations must still become unknown.
+        """
+        s = self.settings
+        r = self.result
+        run = self._run[r.demo]
+        if run < 0 or r.switched or r.jumped:
+            return
+        state = self.runs["state"][run]
+        gain = min(dt / s.leader_offset_time, 1.0)
+        for a in range(self.leader_offset.shape[0]):
+            o = POSE_SIZE * a
+            np.subtract(y[o : o + 3], state[o : o + 3], out=self._residual)
+            # a residual beyond the match tolerance is as likely a timing error (a track lagging a leader
+            # that resumes) as offset: it counts as the tolerance, in its direction (a robust average)
+            size = math.sqrt(float(self._residual @ self._residual))
+            if size > s.match_tolerance:
+                self._residual *= s.match_tolerance / size
+            offset = self.leader_offset[a]
+            offset += gain * self._residual
+            norm = math.sqrt(float(offset[0] * offset[0] + offset[1] * offset[1] + offset[2] * offset[2]))
+            if norm > s.leader_offset_max:
+                offset *= s.leader_offset_max / norm
 
     def _reentry_limit(self, dt, elapsed):
         """Fill ``self._limit``: per demonstration, the latest time a track may land at (seconds into it).
