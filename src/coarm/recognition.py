@@ -1951,6 +1951,7 @@ class Recognizer:
         # the leader's estimated position offset per arm (leader_offset_time), and scratch for its update
         self.leader_offset = np.zeros((db.n_arms, 3))
         self._residual = np.zeros(3)
+        self._tangent = np.zeros(3)
         self.reset()
         if self.backend == "numba":
             self._warm_up()
@@ -2034,10 +2035,12 @@ class Recognizer:
         average of it over ``leader_offset_time`` seconds converges on a
         constant offset across the leader's path (along the path an offset
         reads as a timing error, so it shows where the path turns) and averages
-        the sensor noise away. Each residual counts at most ``match_tolerance``
-        long (a robust average: beyond it a residual is as likely a track lagging
-        a leader that resumes), so the estimate moves at most
-        ``match_tolerance`` per ``leader_offset_time``. Not after a switch or
+        the sensor noise away. Where the demonstrated leader moves, only the
+        residual's part across the path counts (along it, the residual is a
+        track a little behind or ahead); in a dwell all of it. Each residual
+        counts at most ``match_tolerance`` long (a robust average: beyond it a
+        residual is as likely a track lagging a leader that resumes), so the
+        estimate moves at most ``match_tolerance`` per ``leader_offset_time``. Not after a switch or
         jump (the match may be the old one's), nor past ``leader_offset_max``:
         a leader that wanders off the demonstrations must still become unknown.
         """
@@ -2046,11 +2049,24 @@ class Recognizer:
         run = self._run[r.demo]
         if run < 0 or r.switched or r.jumped:
             return
-        state = self.runs["state"][run]
+        states = self.runs["state"]
+        state = states[run]
+        # where the demonstrated leader moves, a residual along the path is a timing error (a track a little
+        # behind or ahead), not offset: only its part across the path, whose direction the run's neighbours
+        # in time give, counts; in a dwell every sample is the one pose, and the whole residual counts
+        moving = self._run_speed[run] >= self._params[-1]
+        after, before = self.runs["next"][run], self.runs["prev"][run]
+        ahead = states[after] if after >= 0 else state
+        behind = states[before] if before >= 0 else state
         gain = min(dt / s.leader_offset_time, 1.0)
         for a in range(self.leader_offset.shape[0]):
             o = POSE_SIZE * a
             np.subtract(y[o : o + 3], state[o : o + 3], out=self._residual)
+            np.subtract(ahead[o : o + 3], behind[o : o + 3], out=self._tangent)
+            length = math.sqrt(float(self._tangent @ self._tangent))
+            if moving and length > 0.0:
+                self._tangent /= length
+                self._residual -= float(self._residual @ self._tangent) * self._tangent
             # a residual beyond the match tolerance is as likely a timing error (a track lagging a leader
             # that resumes) as offset: it counts as the tolerance, in its direction (a robust average)
             size = math.sqrt(float(self._residual @ self._residual))
