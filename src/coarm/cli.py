@@ -430,11 +430,9 @@ def _evaluate_run(args):
         check_output(args.plots, folder=True)
     offsets = _parse_offsets(args.offsets) if args.offsets is not None else None
     if offsets is not None:
-        others = [flag for flag, given in (("--replay", args.replay), ("--jigsaws", args.jigsaws),
-                                           ("--peeling", args.peeling), ("--plots", args.plots),
-                                           ("--quick", args.quick)) if given]  # fmt: skip
-        if others:
-            raise CoarmError(f"--offsets replays the demonstrations shifted: not with {others[0]}")
+        other = _first_given(args, "replay", "jigsaws", "peeling", "plots", "quick")
+        if other:
+            raise CoarmError(f"--offsets replays the demonstrations shifted: not with {other}")
     if not args.demos:
         if args.replay:
             raise CoarmError("--replay replays your demonstrations: give --demos DEMOS")
@@ -455,12 +453,9 @@ def _evaluate_run(args):
                 "evaluated on their own settings (give --demos DEMOS)"
             )
     else:
-        others = [flag for flag, given in (("--jigsaws", args.jigsaws), ("--peeling", args.peeling),
-                                           ("--plots", args.plots), ("--quick", args.quick)) if given]  # fmt: skip
-        if others:
-            raise CoarmError(
-                f"--demos evaluates your demonstrations instead of the built-in suite: not with {others[0]}"
-            )
+        other = _first_given(args, "jigsaws", "peeling", "plots", "quick")
+        if other:
+            raise CoarmError(f"--demos evaluates your demonstrations instead of the built-in suite: not with {other}")
         return _evaluate_own(args, offsets)
     real = {}
     if args.jigsaws:
@@ -499,6 +494,11 @@ def _evaluate_run(args):
         _write_json(args.json, report)
         _say("evaluate", f"wrote {args.json}")
     return 0
+
+
+def _first_given(args, *names):
+    """The first of these options the user gave, as its flag (``--quick``), or None."""
+    return next((f"--{name}" for name in names if getattr(args, name)), None)
 
 
 def _parse_offsets(text):

@@ -1287,6 +1287,12 @@ def _along_path(r, dist, run_next, run_prev, run_state, run_lo, run_hi, y, n_arm
         dist = step_dist
 
 
+def _excess_penalty(excess, tolerance):
+    """A distance beyond the best match (m, scalar or array) as evidence: within ``tolerance`` it counts
+    :data:`_IN_TOLERANCE_WEIGHT` (compiled with numba, for the kernel; NumPy arrays for the reference)."""
+    return np.maximum(excess - tolerance, 0.0) + _IN_TOLERANCE_WEIGHT * np.minimum(excess, tolerance)
+
+
 def _timed(speed, width, min_speed, measure_speed, period, tolerance):
     """Whether the pose times the leader on a run of this speed and width (seconds).
 
@@ -1370,16 +1376,11 @@ def _track_reference(
     base = np.maximum(cont, reenter)
     # within `tolerance` of the demo's best match distances count little: in a dwell, or below the
     # noise, the motion model places the phase, not the noise
-    penalty = np.maximum(e - tolerance, 0.0) + _IN_TOLERANCE_WEIGHT * np.minimum(e, tolerance)
-    select = base + node_score - kd * penalty
+    select = base + node_score - kd * _excess_penalty(e, tolerance)
     # the track's score, between demonstrations, charges the chosen run's distance beyond the best match
     # of any demonstration, discounted alike: the node score is a window score against node centroids, and
     # where two demonstrations' leader paths coincide it may favour the one whose samples are farther
-    if len(ds):
-        e_all = ds - float(np.min(out_near))
-        across = np.maximum(e_all - tolerance, 0.0) + _IN_TOLERANCE_WEIGHT * np.minimum(e_all, tolerance)
-    else:
-        across = ds
+    across = _excess_penalty(ds - float(np.min(out_near)), tolerance) if len(ds) else ds
     order = np.lexsort((idx, -select, demo))  # per demo: best first, ties to the earlier run
     order = order[select[order] > -np.inf]  # candidates no move may reach are none
     first = np.ones(len(order), bool)
@@ -1429,6 +1430,7 @@ _RUN_STARTS = jit(_run_starts_loop)
 _ALONG_PATH = jit(_along_path)
 _PATH_TIME = jit(_path_time)
 _TIMED = jit(_timed)
+_EXCESS_PENALTY = jit(_excess_penalty)
 
 
 def _track_kernel(
@@ -1537,17 +1539,13 @@ def _track_kernel(
                 cont = -np.inf
             entry = reenter if allowed else -np.inf
             base = cont if cont >= entry else entry
-            penalty = (e - tolerance if e > tolerance else 0.0) + _IN_TOLERANCE_WEIGHT * min(e, tolerance)
-            sel = base + score - kd * penalty
+            sel = base + score - kd * _EXCESS_PENALTY(e, tolerance)
             if sel > select[d]:
                 select[d] = sel
                 out_run[d] = r
                 out_v[d] = base + score
                 # charged across demonstrations too, discounted alike (see _track_reference)
-                e_all = run_dist[r] - nearest
-                out_v[d] -= kd * (
-                    (e_all - tolerance if e_all > tolerance else 0.0) + _IN_TOLERANCE_WEIGHT * min(e_all, tolerance)
-                )
+                out_v[d] -= kd * _EXCESS_PENALTY(run_dist[r] - nearest, tolerance)
                 out_jumped[d] = entry > cont
                 out_t[d] = run_lo[r] if entry > cont else at
                 out_late[d] = run_hi[r] if run_hi[r] - run_lo[r] > 2.0 * period else out_t[d]
@@ -1708,7 +1706,7 @@ class TempoRegression:
             sums[6] += duration
         self._head = (i + 1) % self.size
         self._n += 1
-        while self._n > 8 and fit[6] > self.span:  # more motion than the span: the oldest leave too
+        while self._n > _MIN_FIT and fit[6] > self.span:  # more motion than the span: the oldest leave too
             self._drop_oldest()
         rate = _slope(fit) if self._n >= _MIN_FIT else None
         if rate is not None and rate < self.standstill_rate and self.standstill_rate > 0.0:
@@ -1925,27 +1923,27 @@ class Recognizer:
         self._run_dist = np.zeros(len(runs["first"]))
         self._scratch = (np.zeros(n), np.zeros(n), np.zeros(n), self._run_dist)
         self._run_speed = runs["speed"]
+        self._run_state, self._run_next, self._run_prev = runs["state"], runs["next"], runs["prev"]
         self._run_lo, self._run_hi = runs["lo"], runs["hi"]
         self._tempo = TempoRegression(
-            max(int(round(s.tempo_window / self.period)), 8), s.tempo_window, s.tempo_standstill, s.tempo_resume
+            int(round(s.tempo_window / self.period)), s.tempo_window, s.tempo_standstill, s.tempo_resume
         )
         # the slow motion since the last faster measurement, fitted over a longer window (each measurement
         # is less precise); it sets the rate once it covers SLOW_TAKEOVER tempo windows
-        self._slow = TempoRegression(
-            max(int(round(SLOW_SPAN * s.tempo_window / self.period)), 8), SLOW_SPAN * s.tempo_window
-        )
+        self._slow = TempoRegression(int(round(SLOW_SPAN * s.tempo_window / self.period)), SLOW_SPAN * s.tempo_window)
         # ... and over its latest tempo_window alone: a standstill shows there at once, not 2 s later
-        self._slow_recent = TempoRegression(max(int(round(s.tempo_window / self.period)), 8), s.tempo_window)
+        self._slow_recent = TempoRegression(int(round(s.tempo_window / self.period)), s.tempo_window)
         self._speed = np.zeros(n)
         self._args = (
             runs["node_start"], runs["node_stop"], runs["state"], runs["demo"], runs["lo"], runs["hi"], runs["speed"],
             runs["next"], runs["prev"],
         )  # fmt: skip
         self._geometry = (db.n_arms, db.position_weight, db.orientation_weight, s.distance_weight)
+        # the leader is timed where the demonstrated leader moves at least this fast (m/s)
+        self._measure_speed = s.tempo_speed if s.tempo_slow_speed == 0.0 else min(s.tempo_slow_speed, s.tempo_speed)
         self._params = (
             self.period, s.forward_spread, s.backward_spread, s.tempo_uncertainty, -s.switch_cost, s.match_tolerance,
-            _TIMING_HORIZON, s.tempo_speed, s.tempo_speed if s.tempo_slow_speed == 0.0 else
-            min(s.tempo_slow_speed, s.tempo_speed),
+            _TIMING_HORIZON, s.tempo_speed, self._measure_speed,
         )  # fmt: skip
         self._summary = np.zeros(3)
         # the leader's estimated position offset per arm (leader_offset_time), and scratch for its update
@@ -2017,14 +2015,16 @@ class Recognizer:
             return r
         obs = self.observations
         dt = obs.grid_elapsed - self._last_grid if self._last_grid > -math.inf else self.period
+        step = min(dt, self.settings.max_gap)
         window = obs.window()  # refilled from the ring at every call: ours to correct in place
-        if self.settings.leader_offset_time > 0.0:
+        estimate = self.settings.leader_offset_time > 0.0
+        if estimate:
             for a in range(self.leader_offset.shape[0]):
                 window[:, POSE_SIZE * a : POSE_SIZE * a + 3] -= self.leader_offset[a]
-        if self._update(window, min(dt, self.settings.max_gap), dt):
+        if self._update(window, step, dt):
             self._last_grid = obs.grid_elapsed
-            if self.settings.leader_offset_time > 0.0:
-                self._estimate_offset(window[-1], min(dt, self.settings.max_gap))
+            if estimate:
+                self._estimate_offset(window[-1], step)
         return r
 
     def _estimate_offset(self, y, dt):
@@ -2049,13 +2049,13 @@ class Recognizer:
         run = self._run[r.demo]
         if run < 0 or r.switched or r.jumped:
             return
-        states = self.runs["state"]
+        states = self._run_state
         state = states[run]
         # where the demonstrated leader moves, a residual along the path is a timing error (a track a little
         # behind or ahead), not offset: only its part across the path, whose direction the run's neighbours
         # in time give, counts; in a dwell every sample is the one pose, and the whole residual counts
-        moving = self._run_speed[run] >= self._params[-1]
-        after, before = self.runs["next"][run], self.runs["prev"][run]
+        moving = self._run_speed[run] >= self._measure_speed
+        after, before = self._run_next[run], self._run_prev[run]
         ahead = states[after] if after >= 0 else state
         behind = states[before] if before >= 0 else state
         gain = min(dt / s.leader_offset_time, 1.0)
@@ -2074,7 +2074,7 @@ class Recognizer:
                 self._residual *= s.match_tolerance / size
             offset = self.leader_offset[a]
             offset += gain * self._residual
-            norm = math.sqrt(float(offset[0] * offset[0] + offset[1] * offset[1] + offset[2] * offset[2]))
+            norm = math.sqrt(float(offset @ offset))
             if norm > s.leader_offset_max:
                 offset *= s.leader_offset_max / norm
 
