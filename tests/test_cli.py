@@ -684,6 +684,27 @@ def test_evaluate_offsets_replays_your_demonstrations_with_the_leader_shifted(tm
     assert "--leader is for what --demos reads" in assert_error(status, err, tmp_path / "bad.json")
 
 
+def test_evaluate_new_trials_follows_the_built_in_task_demonstrated_anew(tmp_path, capsys):
+    out_json = tmp_path / "new.json"
+    status, out, err = main(capsys, "evaluate", "--new-trials", "1", "--seed", "1", "--json", out_json)
+    assert status == 0, err
+    assert out.startswith("## Built-in peg transfer, new trials: follow the same task demonstrated anew (seed 2)")
+    assert "overall    coarm " in out and "reference-same-ring-normalized-time" in out
+    result = json.loads(out_json.read_text())["new_trials"]
+    assert result["data"]["trial_seeds"] == [2] and set(result["variants"]) == {"coarm", "coarm-blend"}
+    assert "coarm evaluate: trial 1 of 1: the four rings demonstrated anew (seed 2)" in err
+    # one line and no JSON for what cannot run
+    for args, words in (
+        (["--new-trials", "0"], "--new-trials: 0 is not a number of trials from 1 to 50"),
+        (["--new-trials", "1", "--quick"], "--new-trials follows new trials of the built-in task: not with --quick"),
+        (["--new-trials", "1", "--demos", "d.csv"], "not with --demos"),
+        (["--new-trials", "1", "--offsets", "2"], "--offsets replays the demonstrations shifted: not with --new-"),
+    ):
+        status, out, err = main(capsys, "evaluate", *args, "--json", tmp_path / "bad.json")
+        assert words in assert_error(status, err, tmp_path / "bad.json"), err
+        assert out == ""
+
+
 def test_evaluate_replays_your_demonstrations_as_simulated_operators(files, tmp_path, capsys):
     # --replay: one model on all the demonstrations, the built-in suite's operators performing them
     tiny, _, _ = files

@@ -1,4 +1,5 @@
-"""coarm.evaluation: the leader-offset replays (a calibration error), against a run made by hand."""
+"""coarm.evaluation: the leader-offset replays (a calibration error) and the new trials of the built-in task,
+against runs made by hand."""
 
 import math
 
@@ -6,10 +7,18 @@ import numpy as np
 import pytest
 
 from coarm.errors import InputError
-from coarm.evaluation import evaluate_offsets, offsets_table, score_run
+from coarm.evaluation import (
+    SAME_RING,
+    _pose_errors,
+    demonstrated_states,
+    evaluate_new_trials,
+    evaluate_offsets,
+    offsets_table,
+    score_run,
+)
 from coarm.geometry import POSE_SIZE
 from coarm.model import fit
-from coarm.scenarios import OperatorProfile, simulate_operator
+from coarm.scenarios import OperatorProfile, peg_transfer, simulate_operator
 from test_bad_input import synthetic_set
 
 pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
@@ -73,3 +82,43 @@ def test_the_table_has_a_row_per_offset(result):
 def test_offsets_must_be_positive_millimetres(demos, bad):
     with pytest.raises(InputError, match="offsets"):
         evaluate_offsets(demos, bad)
+
+
+@pytest.fixture(scope="module")
+def new_trials():
+    # one new trial of each ring, the follower at 125 Hz (coarm alone: the blend is tested elsewhere)
+    return evaluate_new_trials(seed=2, n_trials=1, variants={"coarm": {}}, rate=125.0)
+
+
+def test_new_trials_are_the_task_demonstrated_anew_and_scored_on_every_tick(new_trials):
+    assert new_trials["data"]["trial_seeds"] == [3] and new_trials["data"]["demonstrations"] == 4
+    summary = new_trials["summary"]
+    assert list(summary["groups"]) == ["ring-1", "ring-2", "ring-3", "ring-4"]
+    methods = ["coarm", "baseline-mean-pose", "baseline-nearest-sample", SAME_RING]
+    assert list(summary["overall"]) == methods
+    assert sorted(new_trials["trials"]) == [f"ring-{k}/trial-1" for k in range(1, 5)]
+    # the reference, by hand: the model fitted on seed 2, the ring-3 trial of seed 3 leading at 125 Hz
+    train, trial = peg_transfer(seed=2), peg_transfer(seed=3)[2]
+    ticks = np.arange(0.0, trial.duration + 1e-9, 1.0 / 125.0)
+    truth = demonstrated_states(trial, ["follower"], ticks)
+    run = fit(train).follower().run(trial.t[0] + ticks, demonstrated_states(trial, ["leader"], ticks))
+    pos, _ = _pose_errors(run.states, truth)
+    got = new_trials["trials"]["ring-3/trial-1"]["coarm"]
+    assert got["position_error_mm_median"] == pytest.approx(np.median(pos) * 1000.0)
+    assert got["holding_fraction"] == pytest.approx(np.mean(run.status >= 2))
+    assert summary["groups"]["ring-3"]["coarm"]["ticks"] == len(ticks)
+    # the same ring's training follower at the trial's normalized time: a few mm off at the median (other
+    # grasp points, other segment timing), and closer at the 95th percentile than the mean pose of all rings
+    same = demonstrated_states(train[2], ["follower"], ticks * train[2].duration / trial.duration)
+    pos, _ = _pose_errors(same, truth)
+    ref = summary["groups"]["ring-3"][SAME_RING]["position_error_mm"]
+    assert ref["median"] == pytest.approx(np.median(pos) * 1000.0) and 0.0 < ref["median"] < 5.0
+    overall = summary["overall"]
+    assert overall[SAME_RING]["position_error_mm"]["p95"] < overall["baseline-mean-pose"]["position_error_mm"]["p95"]
+    assert new_trials["protocol"].startswith("fit on the built-in peg transfer (seed 2); follow the same task")
+
+
+@pytest.mark.parametrize("bad", [0, 51, 1.5, True, "2", None])
+def test_new_trials_are_a_whole_number_from_one_to_fifty(bad):
+    with pytest.raises(InputError, match="new trials"):
+        evaluate_new_trials(n_trials=bad)

@@ -398,6 +398,14 @@ def _evaluate_args(p):
         "leader shifted by each of these offsets along +-x, +-y and +-z (millimetres, comma-separated, e.g. "
         "2,5,10,15): how large a calibration error the follower survives",
     )
+    p.add_argument(
+        "--new-trials",
+        metavar="N",
+        type=int,
+        help="instead of the suite, follow the built-in task demonstrated anew N times per ring (seeds --seed+1 "
+        "..; other grasp and handover points, wander and timing: a new operator, never seen in training), "
+        "against each trial's own follower, with the baselines",
+    )
     from .io import READERS
 
     p.add_argument("--format", default="auto", choices=["auto", *sorted(READERS)],
@@ -430,9 +438,16 @@ def _evaluate_run(args):
         check_output(args.plots, folder=True)
     offsets = _parse_offsets(args.offsets) if args.offsets is not None else None
     if offsets is not None:
-        other = _first_given(args, "replay", "jigsaws", "peeling", "plots", "quick")
+        other = _first_given(args, "replay", "jigsaws", "peeling", "plots", "quick", "new_trials")
         if other:
             raise CoarmError(f"--offsets replays the demonstrations shifted: not with {other}")
+    if args.new_trials is not None:
+        other = _first_given(args, "demos", "replay", "jigsaws", "peeling", "plots", "quick")
+        if other:
+            raise CoarmError(f"--new-trials follows new trials of the built-in task: not with {other}")
+        if not 1 <= args.new_trials <= evaluation.MAX_NEW_TRIALS:
+            raise CoarmError(f"--new-trials: {args.new_trials} is not a number of trials from 1 to "
+                             f"{evaluation.MAX_NEW_TRIALS}")  # fmt: skip
     if not args.demos:
         if args.replay:
             raise CoarmError("--replay replays your demonstrations: give --demos DEMOS")
@@ -445,6 +460,8 @@ def _evaluate_run(args):
 
             settings = _settings_from(args)
             return _evaluate_offsets(args, peg_transfer(seed=args.seed), settings, offsets, "built-in peg transfer")
+        if args.new_trials is not None:
+            return _evaluate_new_trials(args, _settings_from(args))
         given = _given_settings(args)
         if given:
             flag = _setting_flags(_settings_sections())[next(iter(given))]
@@ -498,7 +515,7 @@ def _evaluate_run(args):
 
 def _first_given(args, *names):
     """The first of these options the user gave, as its flag (``--quick``), or None."""
-    return next((f"--{name}" for name in names if getattr(args, name)), None)
+    return next((f"--{name.replace('_', '-')}" for name in names if getattr(args, name)), None)
 
 
 def _parse_offsets(text):
@@ -532,6 +549,32 @@ def _evaluate_offsets(args, demos, settings, offsets, source):
     return 0
 
 
+def _evaluate_new_trials(args, settings):
+    """``coarm evaluate --new-trials N``: the built-in task demonstrated anew, followed by the built-in model."""
+    from . import evaluation
+
+    n = args.new_trials
+    _say("evaluate", f"fitting on the built-in peg transfer (seed {args.seed}); {n} new trial{'s' if n > 1 else ''} "
+                     "of each ring to follow at 500 Hz")  # fmt: skip
+    result = evaluation.evaluate_new_trials(args.seed, n, settings, progress=lambda text: _say("evaluate", text))
+    return _print_held_out(args, f"Built-in peg transfer, new trials: {result['protocol'].split(';')[1].strip()}",
+                           result, "new_trials")  # fmt: skip
+
+
+def _print_held_out(args, title, result, key):
+    """A held-out evaluation's table under a title, and ``{key: result}`` to ``--json``."""
+    from . import evaluation
+
+    print(f"## {title}\n")
+    print("```")
+    print(evaluation.format_held_out(result["summary"]))
+    print("```")
+    if args.json:
+        _write_json(args.json, {key: result})
+        _say("evaluate", f"wrote {args.json}")
+    return 0
+
+
 def _evaluate_own(args, offsets=None):
     """``coarm evaluate --demos``: leave-one-demonstration-out on the user's recordings."""
     from . import evaluation
@@ -548,14 +591,8 @@ def _evaluate_own(args, offsets=None):
     result = evaluation.evaluate_demonstrations(
         demos, settings, progress=lambda text: _say("evaluate", text), source=args.demos
     )
-    print(f"## Your demonstrations ({args.demos}): {result['protocol'].split(';')[0]}\n")
-    print("```")
-    print(evaluation.format_held_out(result["summary"]))
-    print("```")
-    if args.json:
-        _write_json(args.json, {"demos": result})
-        _say("evaluate", f"wrote {args.json}")
-    return 0
+    return _print_held_out(args, f"Your demonstrations ({args.demos}): {result['protocol'].split(';')[0]}", result,
+                           "demos")  # fmt: skip
 
 
 def _evaluate_replays(args, demos, settings):

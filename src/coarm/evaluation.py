@@ -1424,6 +1424,107 @@ def evaluate_offsets(demos, offsets_mm=OFFSETS_MM, settings=None, rate=500.0, se
     }
 
 
+#: Most new trials :func:`evaluate_new_trials` makes per demonstration (each a fresh seed).
+MAX_NEW_TRIALS = 50
+#: :func:`evaluate_new_trials`'s reference: the same ring's training follower at the trial's normalized time.
+SAME_RING = "reference-same-ring-normalized-time"
+
+
+def evaluate_new_trials(seed=0, n_trials=3, settings=None, variants=None, rate=500.0, progress=None):
+    """The built-in peg transfer performed by new operators: each ring demonstrated again, never seen in training.
+
+    A model is fitted to the four demonstrations of
+    :func:`coarm.scenarios.peg_transfer` with ``seed``; the trials to follow
+    are the same task demonstrated anew with the seeds ``seed + 1`` ..
+    ``seed + n_trials``: the same rings, pegs and shared rest and handover
+    poses, but other grasp points and handover point (jitter 0.6-0.8 mm per
+    axis), another smooth wander (0.6 mm, 0.6 degrees) and other segment
+    timing (within 10 %): what a second operator of the same procedure does.
+    Each trial's leader leads at ``rate`` and the follower is scored on every
+    tick against that trial's own demonstrated follower, next to the baselines
+    (:func:`evaluate_held_out`). Unlike the scenario suite, whose operators
+    retrace a demonstrated leader path exactly, this asks how coarm does where
+    the leader is a millimetre or two off every demonstration all along.
+
+    Parameters
+    ----------
+    seed : int
+        Seed of the training demonstrations.
+    n_trials : int
+        New trials per ring, 1 .. :data:`MAX_NEW_TRIALS`.
+    settings : Settings, optional
+        Default ``Settings()`` (what ``coarm fit`` uses).
+    variants : dict of str to dict, optional
+        Default :data:`OWN_VARIANTS`.
+    rate : float
+        Control rate, Hz.
+    progress : callable, optional
+        ``progress(text)``.
+
+    Returns
+    -------
+    dict
+        JSON-able: ``data``, ``protocol``, ``settings``, ``variants``,
+        ``summary`` (:func:`summarize_held_out`, one group per ring, the
+        trials pooled), ``trials`` (per trial and ring, medians) and
+        ``latency`` (per variant).
+
+    Raises
+    ------
+    InputError
+        ``n_trials`` not a whole number in 1 .. :data:`MAX_NEW_TRIALS`.
+    """
+    from .model import Settings
+    from .scenarios import peg_transfer
+
+    if (
+        isinstance(n_trials, bool)
+        or not isinstance(n_trials, (int, np.integer))
+        or not (1 <= n_trials <= MAX_NEW_TRIALS)
+    ):
+        raise InputError(f"new trials: {n_trials!r} is not a whole number from 1 to {MAX_NEW_TRIALS}")
+    base = Settings() if settings is None else settings
+    variants = OWN_VARIANTS if variants is None else variants
+    train = peg_transfer(seed=seed)
+    records = []
+    for k in range(1, int(n_trials) + 1):
+        if progress is not None:
+            progress(f"trial {k} of {n_trials}: the four rings demonstrated anew (seed {seed + k})")
+        trials = peg_transfer(seed=seed + k)
+        recs = evaluate_held_out(train, list(trials), base, variants, rate)
+        for j, (r, trial) in enumerate(zip(recs, trials)):
+            r.pop("fit_seconds", None)
+            # a reference no online method has: the training demonstration of the same ring, its time
+            # stretched to the trial's duration (told which ring and how long)
+            ticks = r["t"] - trial.t[0]
+            same = demonstrated_states(train[j], train.task.followers, ticks * train[j].duration / trial.duration)
+            pos, ang = _pose_errors(same, demonstrated_states(trial, train.task.followers, ticks))
+            r["methods"][SAME_RING] = {"position": pos, "orientation": ang, "status": None, "tick_seconds": None}
+            r["label"] = f"{r['label']}/trial-{k}"
+        records += recs
+    return {
+        "data": {
+            **_describe_set(train, f"built-in peg transfer, seed {seed}"),
+            "trials": int(n_trials),
+            "trial_seeds": [seed + k for k in range(1, int(n_trials) + 1)],
+        },
+        "protocol": f"fit on the built-in peg transfer (seed {seed}); follow the same task demonstrated anew "
+        f"({_seeds_text(seed, n_trials)}), each trial's leader at {rate:g} Hz; errors against that trial's "
+        "demonstrated follower pose at every tick (position mm, full rotation angle degrees), ticks pooled per "
+        "ring and overall",
+        "settings": base.to_dict(),
+        "variants": variants,
+        "rate": float(rate),
+        "summary": summarize_held_out(records, groups=lambda label: label.split("/")[0]),
+        "trials": _json_records(records),
+        "latency": {m: _latency(records, m) for m in variants},
+    }
+
+
+def _seeds_text(seed, n_trials):
+    return f"seed {seed + 1}" if n_trials == 1 else f"seeds {seed + 1}..{seed + n_trials}"
+
+
 def offsets_table(summary):
     """The ``summary`` of :func:`evaluate_offsets` as a Markdown table (one row per offset)."""
     lines = [
@@ -1511,7 +1612,7 @@ def evaluate_peeling(path, settings=None, variants=None, rate=None, max_seconds=
             "sequences": demos.labels,
             "durations_s": [float(x) for x in demos.durations],
             "samples": int(demos.n_samples),
-        },  # fmt: skip
+        },
         "protocol": "fit on one sequence, run the other (both ways); every tick; errors against the recorded "
         "passive-arm pose at that tick (position mm, full rotation angle degrees); groups are held-out sequences",
         "settings": base.to_dict(),
