@@ -281,7 +281,9 @@ def test_a_leader_held_millimetres_off_does_not_skip_the_follower_ahead_with_a_r
     # leader matches the start of another ring's return path, 4.7 s later in that ring, a little
     # better than ring-1's own handover dwell, and that evidence gathers at ~150 units a second; a
     # re-entry there (or a lost track's widened continuation) ran the follower through the handover
-    # 2.2 s (0.099 of the task) ahead of the leader, 70 mm off; with re-entries bounded it does not
+    # 2.2 s (0.099 of the task) ahead of the leader, 70 mm off; with re-entries bounded it does not, and
+    # now not without either: the still leader's evidence no longer adds up, and a difference within the
+    # operator's repeatability (3 mm) counts little
     demos, model = peg
     e = simulate_operator(demos, 0, OperatorProfile(), rate=500.0)
     states = e.states.copy()
@@ -293,7 +295,10 @@ def test_a_leader_held_millimetres_off_does_not_skip_the_follower_ahead_with_a_r
         moving = speed(run, e.t) > 0.005
         ahead[lead] = np.max((run.phase - e.phase)[moving])
     assert ahead[0.5] <= 0.03
-    assert ahead[0.0] > 0.05  # the default (no bound) still skips: the case the setting is for
+    assert ahead[0.0] <= 0.03  # 0.015; 0.099 before repeatability and evidence_speed
+    # the case the setting is for, as it was: every difference evidence, by the answer
+    run = model.follower(repeatability=0.0, evidence_speed=1e-9).run(e.t, states)
+    assert np.max((run.phase - e.phase)[speed(run, e.t) > 0.005]) > 0.05
 
 
 def test_a_leader_held_5_mm_off_gets_the_task_done_with_the_offset_estimated(peg):
@@ -333,6 +338,44 @@ def test_sensor_noise_where_two_demonstrations_leader_paths_coincide():
     assert np.all(run.recognized_demo[t >= 9.0] == e.demo[keep][t >= 9.0])
     err = np.linalg.norm(run.states[:, :3] - e.follower_state()[keep][:, :3], axis=1)
     assert np.percentile(err[t > 0.5], 95) <= 0.005  # 1.5 mm; 21.7 mm on the wrong ring
+
+
+@pytest.fixture(scope="module")
+def peg_model():
+    return fit(peg_transfer(seed=0))
+
+
+def _follow_new_trial(model, seed, ring):
+    """A new operator: ring ``ring`` of the task demonstrated anew (``seed``), its leader at 125 Hz."""
+    from coarm.evaluation import demonstrated_states
+
+    trial = peg_transfer(seed=seed)[ring]
+    ticks = np.arange(0.0, trial.duration + 1e-9, 1 / 125.0)
+    t = trial.t[0] + ticks
+    run = model.follower().run(t, demonstrated_states(trial, ["leader"], ticks))
+    check_output(run, t)
+    err = np.linalg.norm(run.states[:, :3] - demonstrated_states(trial, ["follower"], ticks)[:, :3], axis=1)
+    return trial, ticks, run, err
+
+
+def test_a_new_trial_is_not_lost_to_the_nearest_ring_at_the_shared_handover(peg_model):
+    # ring-4 demonstrated anew (seed 2) holds the ring at the handover 2.1 mm from ring-4's and 0.7 mm from
+    # ring-1's: the evidence of a still leader added up answer after answer (55 units a second) and ring-1
+    # took over within 0.4 s, and the follower placed the ring on ring-1's peg (55 mm p95). A still leader
+    # is one observation, and differences within the operator's repeatability count little
+    trial, ticks, run, err = _follow_new_trial(peg_model, 2, 3)
+    assert np.all(run.recognized_demo[ticks >= 0.4 * trial.duration] == 3)
+    assert np.percentile(err, 95) <= 0.010  # 4.1 mm
+    assert np.mean(run.status >= 2) == 0.0
+
+
+def test_a_new_trial_keeps_its_ring_where_every_ring_is_millimetres_off(peg_model):
+    # ring-3 demonstrated anew (seed 1): on the shared way to the handover every ring was 1.3-3.7 mm off
+    # and the search kept only the nodes within 5 units (1.7 mm over the window) of the best, so ring-3's
+    # track died and the follower held, ambiguous, for 6 s (62 mm p95)
+    trial, ticks, run, err = _follow_new_trial(peg_model, 1, 2)
+    assert np.all(run.recognized_demo[ticks >= 0.4 * trial.duration] == 2)
+    assert np.mean(run.status >= 2) == 0.0 and run.phase[-1] > 0.9
 
 
 def test_dropped_ticks(follower, steady, clean):

@@ -221,8 +221,9 @@ def test_margins_grow_with_the_node_radius():
     for level in range(1, db.n_levels):
         radius = np.median(db.node_radius[off[level - 1] : off[level]])
         assert margins[level - 1] == pytest.approx(2.0 + 0.5 * 100.0 * 4 * radius)
-    assert margins[-1] == 2.0
-    assert np.all(level_margins(db, s.replace(allowance=0.0)) == 2.0)
+    # the last level keeps the nodes within the repeatability (per window sample) too
+    assert margins[-1] == pytest.approx(2.0 + 100.0 * 4 * s.repeatability)
+    assert np.all(level_margins(db, s.replace(allowance=0.0, repeatability=0.0)) == 2.0)
 
 
 def test_bad_windows_and_settings():

@@ -367,11 +367,15 @@ def _track_inputs(rng, db, runs, settings):
     rate = float(rng.uniform(0.0, 2.0))
     dt = float(rng.choice([PERIOD, rng.uniform(0.0, 0.25)]))
     limit = np.where(rng.random(n_demos) < 0.3, np.inf, rng.uniform(-0.1, 1.1, n_demos) * durations)
-    tracks = (t_track, t_blind, t_late, prev_run, v_track, rate, dt, limit)
+    # the weight of the evidence between demonstrations (the leader's motion)
+    evidence = float(rng.choice([0.0, 1.0, rng.uniform(0.0, 1.0)]))
+    tracks = (t_track, t_blind, t_late, prev_run, v_track, rate, dt, evidence, limit)
     s = settings
+    between = float(rng.choice([s.match_tolerance, s.repeatability, rng.uniform(0.0, 0.01)]))
     params = (
         PERIOD, s.forward_spread, s.backward_spread, s.tempo_uncertainty, -s.switch_cost, s.match_tolerance,
-        _TIMING_HORIZON, s.tempo_speed, float(rng.choice([s.tempo_speed, s.tempo_slow_speed, 0.0])),
+        between, s.distance_weight * s.window * between, _TIMING_HORIZON, s.tempo_speed,
+        float(rng.choice([s.tempo_speed, s.tempo_slow_speed, 0.0])),
     )  # fmt: skip
     current = int(rng.integers(0, n_demos))
     return kept, kept_scores, y, tracks, params, current
@@ -836,3 +840,30 @@ def test_the_offset_estimate_is_bounded_and_a_leader_far_off_is_still_unknown(pe
     assert norms.max() <= 0.004 + 1e-12 and norms[e.t > 8.0].min() > 0.0039  # held at the bound
     # the estimate does not follow an excursion: unknown within a tick or two of it, the whole second
     assert np.all(status[(e.t >= 9.05) & (e.t < 10.0)] == UNKNOWN)
+
+
+def test_evidence_between_demonstrations_is_the_leader_s_motion(peg):
+    # a leader holding still repeats one observation: its evidence between demonstrations is nil; moving at
+    # evidence_speed or faster it counts in full, slower in proportion; 0.5 mm of sensor noise on a still
+    # leader, smoothed over 0.1 s, counts little
+    _, model = peg
+    rec = Recognizer(model.database, model.sample_period, RecognitionSettings())
+    period = model.sample_period
+    pose = model.database.sample_state[0].copy()
+
+    def weights(velocity, noise=0.0, n=200, seed=0):
+        rec.reset()
+        rng = np.random.default_rng(seed)
+        out = []
+        for k in range(n):
+            y = pose.copy()
+            y[:3] += np.asarray(velocity) * k * period + rng.normal(0.0, noise, 3)
+            out.append(rec._evidence(y, period))
+        return np.array(out)
+
+    assert weights((0.0, 0.0, 0.0))[0] == 0.0 and np.all(weights((0.0, 0.0, 0.0)) == 0.0)
+    assert np.allclose(weights((0.04, 0.0, 0.0))[100:], 1.0)
+    assert np.allclose(weights((0.0, 0.01, 0.0))[100:], 0.5, atol=1e-3)  # the average settles as (1 - dt / 0.1 s)^k
+    noisy = weights((0.0, 0.0, 0.0), noise=0.0005)
+    assert np.median(noisy[50:]) < 0.5
+    assert rec._evidence(pose, 0.0) == 0.0  # no time passed: no new observation

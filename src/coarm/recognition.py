@@ -44,7 +44,9 @@ median radius (max distance of a node's samples to its mean) of the level's
 nodes: an observation at a sample of node ``v`` is at most ``r_v`` from
 ``mean(v)``, so a sequence through the right ancestors loses at most about
 ``K_d * w * r`` against one through nodes whose means fit by chance. The last
-level, whose nodes are the answer, uses the plain ``cutoff``.
+level, whose nodes are the answer, uses ``cutoff + K_d * w * repeatability``:
+the nodes of every demonstration whose leader path lies within the
+repeatability of the best one's stay candidates of the online tracks.
 """
 
 from __future__ import annotations
@@ -84,7 +86,11 @@ class RecognitionSettings(SettingsBase):
     all windows measured (``coarm.bench.pruning_survival``). ``max_kept`` 16
     bounds the work per level (at most 32 considered nodes) so that latency has
     a ceiling on dense databases (many overlapping demonstrations); at paper
-    scale it rarely binds.
+    scale it rarely binds. ``repeatability`` 3 mm is how closely a practised
+    operator retraces a path (a teleoperated tool tip: 2-5 mm); the last level
+    keeps ``K_d * w * repeatability`` (9 units) more than ``cutoff`` so that
+    every demonstration that near stays a candidate. ``evidence_speed`` 20 mm/s
+    is ``tempo_speed``: where the leader moves that fast its pose also times it.
     """
 
     window: int = setting(3, "leader samples in the sliding window (w)", unit="samples", low=1, high=64)
@@ -121,6 +127,16 @@ class RecognitionSettings(SettingsBase):
     match_tolerance: float = setting(
         0.001, "sample distances this close to a demonstration's best match count as equal", unit="m", low=0.0
     )
+    repeatability: float = setting(
+        0.003, "leader paths of different demonstrations this close are one motion: between demonstrations, "
+        "differences of pose distance (and of node score, per window sample) up to this count little", unit="m",
+        low=0.0,
+    )  # fmt: skip
+    evidence_speed: float = setting(
+        0.02, "between demonstrations, a pose counts in full as evidence where the leader moves at least this "
+        "fast (its pose smoothed over 0.1 s), in proportion below: a leader holding still repeats one observation",
+        unit="m/s", low=0.0, low_open=True,
+    )  # fmt: skip
     reentry_lead: float = setting(
         0.0,
         "a switch or jump lands at most this far ahead of where the recognized demonstration puts the operator "
@@ -471,7 +487,8 @@ def level_margins(database, settings):
     """Score margin kept below the best on every level.
 
     ``cutoff + allowance * K_d * w * r_l`` above the last level, with ``r_l``
-    the median node radius of level ``l``; ``cutoff`` on the last level.
+    the median node radius of level ``l``; ``cutoff + K_d * w * repeatability``
+    on the last level.
 
     Returns
     -------
@@ -480,7 +497,10 @@ def level_margins(database, settings):
     off = database.level_offsets
     radius = np.array([np.median(database.node_radius[off[i] : off[i + 1]]) for i in range(len(off) - 1)])
     margins = settings.cutoff + settings.allowance * settings.distance_weight * settings.window * radius
-    margins[-1] = settings.cutoff
+    # the last level's nodes are the tracks' candidates: a demonstration whose leader path lies within the
+    # repeatability of the best one's is the same motion and must stay one (pruned, its track would die and
+    # have to re-enter at the switch cost)
+    margins[-1] = settings.cutoff + settings.distance_weight * settings.window * settings.repeatability
     return margins
 
 
@@ -956,6 +976,10 @@ class ObservationWindow:
 #: Inside the match tolerance, sample distances still count this much (so a moving leader
 #: is timed by its data, to a fraction of the tolerance, while noise in a dwell is not).
 _IN_TOLERANCE_WEIGHT = 0.02
+#: The leader's pose is smoothed over this long (s, an exponential average) before its motion weighs the
+#: evidence between demonstrations (``evidence_speed``): sensor noise of 0.5 mm then moves it about 0.04 mm
+#: per 125 Hz answer, a quarter of what a 20 mm/s motion does.
+EVIDENCE_SMOOTHING = 0.1
 #: The slow-motion tempo fit (``tempo_slow_speed``) spans this many ``tempo_window`` of such motion ...
 SLOW_SPAN = 4.0
 #: ... and sets the rate once this many of them came with no faster measurement ...
@@ -1308,9 +1332,9 @@ def _timed(speed, width, min_speed, measure_speed, period, tolerance):
 
 def _track_reference(
     kept, kept_scores, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed, run_next, run_prev,
-    y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, reentry_limit, period, sigma_f,
-    sigma_b, growth, jump, tolerance, horizon, min_speed, measure_speed, current,
-    out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, out_speed, summary,
+    y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, evidence, reentry_limit, period,
+    sigma_f, sigma_b, growth, jump, tolerance, between, node_between, horizon, min_speed, measure_speed,
+    current, out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, out_speed, summary,
 ):  # fmt: skip
     """One update of the per-demonstration tracks (NumPy reference of :func:`_track_kernel`)."""
     if len(kept):
@@ -1380,7 +1404,9 @@ def _track_reference(
     # the track's score, between demonstrations, charges the chosen run's distance beyond the best match
     # of any demonstration, discounted alike: the node score is a window score against node centroids, and
     # where two demonstrations' leader paths coincide it may favour the one whose samples are farther
-    across = _excess_penalty(ds - float(np.min(out_near)), tolerance) if len(ds) else ds
+    across = _excess_penalty(ds - float(np.min(out_near)), between) if len(ds) else ds
+    # ... and the node score's shortfall from the best kept node's, discounted alike (per window sample)
+    short = _excess_penalty(float(np.max(kept_scores)) - node_score, node_between) if len(ds) else ds
     order = np.lexsort((idx, -select, demo))  # per demo: best first, ties to the earlier run
     order = order[select[order] > -np.inf]  # candidates no move may reach are none
     first = np.ones(len(order), bool)
@@ -1395,7 +1421,7 @@ def _track_reference(
         d = demo[k]
         r = idx[k]
         out_run[d] = r
-        out_v[d] = base[k] + node_score[k] - kd * across[k]
+        out_v[d] = base[k] - evidence * (short[k] + kd * across[k])
         out_jumped[d] = reenter[k] > cont[k]
         out_t[d] = lo[k] if out_jumped[d] else at[k]
         dwell = run_hi[r] - run_lo[r] > 2.0 * period
@@ -1435,8 +1461,9 @@ _EXCESS_PENALTY = jit(_excess_penalty)
 
 def _track_kernel(
     kept, kept_scores, n_kept, run_start, run_stop, run_state, run_demo, run_lo, run_hi, run_speed, run_next,
-    run_prev, y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, reentry_limit, period,
-    sigma_f, sigma_b, growth, jump, tolerance, horizon, min_speed, measure_speed, current,
+    run_prev, y, n_arms, wp, wq, kd, t_track, t_blind, t_late, prev_run, v_track, rate, dt, evidence,
+    reentry_limit, period, sigma_f, sigma_b, growth, jump, tolerance, between, node_between, horizon, min_speed,
+    measure_speed, current,
     out_t, out_blind, out_late, out_v, out_near, out_run, out_jumped, out_time, out_var, out_speed, summary,
     w_all, w_moving, select, run_dist,
 ):  # fmt: skip
@@ -1511,6 +1538,10 @@ def _track_kernel(
             ds = _ROW_DISTANCE(run_state, r, y, n_arms, wp, wq)
             if ds <= out_near[d] + 2.0 * tolerance:
                 out_blind[d] = 1.0
+    top_score = -np.inf
+    for k in range(n_kept):
+        if kept_scores[k] > top_score:
+            top_score = kept_scores[k]
     for k in range(n_kept):  # pass 2: the pose's own timing, and the best run, per demo
         v = kept[k]
         score = kept_scores[k]
@@ -1543,9 +1574,13 @@ def _track_kernel(
             if sel > select[d]:
                 select[d] = sel
                 out_run[d] = r
-                out_v[d] = base + score
-                # charged across demonstrations too, discounted alike (see _track_reference)
-                out_v[d] -= kd * _EXCESS_PENALTY(run_dist[r] - nearest, tolerance)
+                # between demonstrations: the node score's shortfall from the best and the distance beyond
+                # the best match of any demonstration, each discounted within the repeatability (see
+                # _track_reference)
+                out_v[d] = base - evidence * (
+                    _EXCESS_PENALTY(top_score - score, node_between)
+                    + kd * _EXCESS_PENALTY(run_dist[r] - nearest, between)
+                )
                 out_jumped[d] = entry > cont
                 out_t[d] = run_lo[r] if entry > cont else at
                 out_late[d] = run_hi[r] if run_hi[r] - run_lo[r] > 2.0 * period else out_t[d]
@@ -1869,15 +1904,22 @@ class Recognizer:
     than any such lead (README, *Follower*). The recognized demonstration
     is the best track: it changes only when another one has gathered
     ``switch_cost`` more evidence, consecutive windows being linked through the
-    tracks. A track gains the window's node score less ``distance_weight``
-    times the chosen sample's distance beyond the best match of any
-    demonstration: where two demonstrations' leader paths coincide, a node
-    mean can favour the one whose samples are farther from the leader. Inside
-    a node, sample distances within ``match_tolerance`` of the best count as
-    equal (here and between demonstrations), so in a demonstrated dwell, where the leader's pose
-    cannot tell the time, the motion model advances the phase with elapsed time,
-    at most to the end of the dwell, where the samples of the next motion no
-    longer match a leader that has not moved.
+    tracks. Between demonstrations a track is charged its node's window score
+    short of the best kept node's and ``distance_weight`` times the chosen
+    sample's distance beyond the best match of any demonstration (where two
+    demonstrations' leader paths coincide, a node mean can favour the one whose
+    samples are farther from the leader), each counting little within
+    ``repeatability`` (the score per window sample): another operator of the
+    same procedure is a millimetre or two off every demonstration, and where
+    the demonstrations coincide that far their differences say nothing about
+    which one is under way. The charge is weighted by the leader's motion
+    (``evidence_speed``): a leader holding still repeats one observation, and
+    seconds of it at a shared rest or handover pose must not add up. Inside a
+    demonstration, sample distances within ``match_tolerance`` of the best count
+    as equal, so in a demonstrated dwell, where the leader's pose cannot tell the
+    time, the motion model advances the phase with elapsed time, at most to the
+    end of the dwell, where the samples of the next motion no longer match a
+    leader that has not moved.
 
     Parameters
     ----------
@@ -1941,15 +1983,20 @@ class Recognizer:
         self._geometry = (db.n_arms, db.position_weight, db.orientation_weight, s.distance_weight)
         # the leader is timed where the demonstrated leader moves at least this fast (m/s)
         self._measure_speed = s.tempo_speed if s.tempo_slow_speed == 0.0 else min(s.tempo_slow_speed, s.tempo_speed)
+        # between demonstrations differences count little up to the repeatability (at least the match tolerance)
+        between = max(s.repeatability, s.match_tolerance)
         self._params = (
             self.period, s.forward_spread, s.backward_spread, s.tempo_uncertainty, -s.switch_cost, s.match_tolerance,
-            _TIMING_HORIZON, s.tempo_speed, self._measure_speed,
+            between, s.distance_weight * s.window * s.repeatability, _TIMING_HORIZON, s.tempo_speed,
+            self._measure_speed,
         )  # fmt: skip
         self._summary = np.zeros(3)
         # the leader's estimated position offset per arm (leader_offset_time), and scratch for its update
         self.leader_offset = np.zeros((db.n_arms, 3))
         self._residual = np.zeros(3)
         self._tangent = np.zeros(3)
+        # the leader's pose smoothed over EVIDENCE_SMOOTHING, whose motion weighs the evidence between demos
+        self._smoothed_leader = np.zeros(db.sample_state.shape[1])
         self.reset()
         if self.backend == "numba":
             self._warm_up()
@@ -1991,6 +2038,7 @@ class Recognizer:
         self._demo = 0
         self._last_grid = -math.inf
         self.leader_offset[:] = 0.0
+        self._smoothed_leader[0] = math.nan  # set from the first answer's pose
 
     def observe(self, t, state):
         """Take one leader observation and update the answer.
@@ -2078,6 +2126,43 @@ class Recognizer:
             if norm > s.leader_offset_max:
                 offset *= s.leader_offset_max / norm
 
+    def _evidence(self, y, dt):
+        """How much this answer counts as evidence between demonstrations, 0-1: the leader's motion.
+
+        A leader that holds still shows the same pose answer after answer: one
+        observation, not one per answer, so a few millimetres' difference between
+        demonstrations at a shared rest or handover pose must not add up with
+        time. The weight is the motion of the leader's pose smoothed over
+        :data:`EVIDENCE_SMOOTHING` (positions, and rotations at the database's
+        orientation weight), per ``evidence_speed * dt``, at most 1.
+        """
+        p = self._smoothed_leader
+        if math.isnan(p[0]):
+            p[:] = y
+            return 0.0
+        if dt <= 0.0:
+            return 0.0
+        alpha = min(dt / EVIDENCE_SMOOTHING, 1.0)
+        n_arms, wp, wq = self.database.n_arms, self.database.position_weight, self.database.orientation_weight
+        moved = 0.0
+        for a in range(n_arms):
+            o = POSE_SIZE * a
+            dx, dy, dz = alpha * (y[o] - p[o]), alpha * (y[o + 1] - p[o + 1]), alpha * (y[o + 2] - p[o + 2])
+            p[o] += dx
+            p[o + 1] += dy
+            p[o + 2] += dz
+            # the quaternion on the smoothed one's side (q and -q are one rotation)
+            dot = y[o + 3] * p[o + 3] + y[o + 4] * p[o + 4] + y[o + 5] * p[o + 5] + y[o + 6] * p[o + 6]
+            sign = 1.0 if dot >= 0.0 else -1.0
+            turned = 0.0
+            for c in range(o + 3, o + 7):
+                dq = alpha * (sign * y[c] - p[c])
+                p[c] += dq
+                turned += dq * dq
+            # a small change dq of a unit quaternion turns it by about 2 |dq|
+            moved += wp * math.sqrt(dx * dx + dy * dy + dz * dz) + wq * 2.0 * math.sqrt(turned)
+        return min(moved / (self.settings.evidence_speed * dt), 1.0)
+
     def _reentry_limit(self, dt, elapsed):
         """Fill ``self._limit``: per demonstration, the latest time a track may land at (seconds into it).
 
@@ -2148,7 +2233,17 @@ class Recognizer:
             self._time, self._var, self._speed, self._summary,
         )  # fmt: skip
         self._reentry_limit(dt, elapsed)
-        tracks = (self._t, self._blind, self._late, self._run, self._v, self._rate, dt, self._limit)
+        tracks = (
+            self._t,
+            self._blind,
+            self._late,
+            self._run,
+            self._v,
+            self._rate,
+            dt,
+            self._evidence(y, dt),
+            self._limit,
+        )
         if self.backend == "numba":
             _TRACK_KERNEL(
                 res.kept, res.kept_scores, len(res.kept), *self._args, y, *self._geometry, *tracks, *self._params,
