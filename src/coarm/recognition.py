@@ -129,7 +129,8 @@ class RecognitionSettings(SettingsBase):
     )
     repeatability: float = setting(
         0.003, "leader paths of different demonstrations this close are one motion: between demonstrations, "
-        "differences of pose distance (and of node score, per window sample) up to this count little", unit="m",
+        "differences of pose distance (and of node score, per window sample) up to this count little while the "
+        "leader is this near one", unit="m",
         low=0.0,
     )  # fmt: skip
     evidence_speed: float = setting(
@@ -1404,7 +1405,12 @@ def _track_reference(
     # the track's score, between demonstrations, charges the chosen run's distance beyond the best match
     # of any demonstration, discounted alike: the node score is a window score against node centroids, and
     # where two demonstrations' leader paths coincide it may favour the one whose samples are farther
-    across = _excess_penalty(ds - float(np.min(out_near)), between) if len(ds) else ds
+    # within the repeatability only while the leader is that near a demonstration (performing one); farther
+    # off, where it goes its own way, every difference is evidence
+    nearest = float(np.min(out_near)) if len(ds) else np.inf
+    if nearest > between:
+        between, node_between = tolerance, 0.0
+    across = _excess_penalty(ds - nearest, between) if len(ds) else ds
     # ... and the node score's shortfall from the best kept node's, discounted alike (per window sample)
     short = _excess_penalty(float(np.max(kept_scores)) - node_score, node_between) if len(ds) else ds
     order = np.lexsort((idx, -select, demo))  # per demo: best first, ties to the earlier run
@@ -1529,6 +1535,9 @@ def _track_kernel(
     for d in range(n_demos):
         if out_near[d] < nearest:
             nearest = out_near[d]
+    if nearest > between:  # the repeatability only while the leader is that near (see _track_reference)
+        between = tolerance
+        node_between = 0.0
     for d in range(n_demos):
         # out_blind holds, until the end, whether the leader still matches the pose of the run the track
         # was in: then the rest of a dwell may not be skipped
@@ -1909,10 +1918,12 @@ class Recognizer:
     sample's distance beyond the best match of any demonstration (where two
     demonstrations' leader paths coincide, a node mean can favour the one whose
     samples are farther from the leader), each counting little within
-    ``repeatability`` (the score per window sample): another operator of the
-    same procedure is a millimetre or two off every demonstration, and where
-    the demonstrations coincide that far their differences say nothing about
-    which one is under way. The charge is weighted by the leader's motion
+    ``repeatability`` (the score per window sample) while the leader is that
+    near a demonstration: another operator of the same procedure is a
+    millimetre or two off every demonstration, and where the demonstrations
+    coincide that far their differences say nothing about which one is under
+    way (a leader farther off goes its own way, and there every difference is
+    evidence). The charge is weighted by the leader's motion
     (``evidence_speed``): a leader holding still repeats one observation, and
     seconds of it at a shared rest or handover pose must not add up. Inside a
     demonstration, sample distances within ``match_tolerance`` of the best count
