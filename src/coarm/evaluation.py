@@ -1522,6 +1522,7 @@ def evaluate_new_trials(seed=0, n_trials=3, settings=None, variants=None, rate=5
 
 
 def _seeds_text(seed, n_trials):
+    """The new trials' seeds, for the protocol: ``seed 3`` or ``seeds 1..3``."""
     return f"seed {seed + 1}" if n_trials == 1 else f"seeds {seed + 1}..{seed + n_trials}"
 
 

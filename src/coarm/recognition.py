@@ -2245,16 +2245,8 @@ class Recognizer:
         )  # fmt: skip
         self._reentry_limit(dt, elapsed)
         tracks = (
-            self._t,
-            self._blind,
-            self._late,
-            self._run,
-            self._v,
-            self._rate,
-            dt,
-            self._evidence(y, dt),
-            self._limit,
-        )
+            self._t, self._blind, self._late, self._run, self._v, self._rate, dt, self._evidence(y, dt), self._limit,
+        )  # fmt: skip
         if self.backend == "numba":
             _TRACK_KERNEL(
                 res.kept, res.kept_scores, len(res.kept), *self._args, y, *self._geometry, *tracks, *self._params,
