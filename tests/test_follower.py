@@ -296,16 +296,20 @@ def test_a_leader_held_millimetres_off_does_not_skip_the_follower_ahead_with_a_r
         ahead[lead] = np.max((run.phase - e.phase)[moving])
     assert ahead[0.5] <= 0.03
     assert ahead[0.0] <= 0.03  # 0.015; 0.099 before repeatability and evidence_speed
-    # the case the setting is for, as it was: every difference evidence, by the answer
-    run = model.follower(repeatability=0.0, evidence_speed=1e-9).run(e.t, states)
-    assert np.max((run.phase - e.phase)[speed(run, e.t) > 0.005]) > 0.05
+    # the case the setting is for, as it was: every difference evidence, by the answer, and the offset
+    # taken as it comes; the offset estimate alone mends it too (the 2 mm are taken off within 2 s)
+    for lot, worst in ((0.0, None), (1.0, 0.03)):
+        run = model.follower(repeatability=0.0, evidence_speed=1e-9, leader_offset_time=lot).run(e.t, states)
+        ahead = np.max((run.phase - e.phase)[speed(run, e.t) > 0.005])
+        assert ahead > 0.05 if worst is None else ahead <= worst, (lot, ahead)
 
 
 def test_a_leader_held_5_mm_off_gets_the_task_done_with_the_offset_estimated(peg):
     # ring-1 replayed 5 mm off in +x (a calibration error): holding still at the shared rest pose while
     # the follower should place the ring, the leader matches the end of its approach, 4 mm away, better
     # than the dwell, reads as paused there, and the follower stops at 15.4 s of 22 (75 mm p95 off);
-    # with leader_offset_time the offset is estimated on the way and taken off
+    # with leader_offset_time (on by default, 1 s) the offset is estimated on the way and taken off, all
+    # but leader_offset_deadband of it (2.0 mm p95; 1.5 mm taking off all of it)
     demos, model = peg
     e = simulate_operator(demos, 0, OperatorProfile(), rate=500.0)
     states = e.states.copy()
@@ -318,7 +322,8 @@ def test_a_leader_held_5_mm_off_gets_the_task_done_with_the_offset_estimated(peg
         p95[lot] = np.percentile(np.linalg.norm(run.states[:, :3] - truth, axis=1)[e.t > 0.5], 95)
         if lot:
             assert run.phase[-1] > 0.99 and np.all(run.status[e.t > 1.0] == FOLLOWING)
-    assert p95[1.0] <= 0.002 < 0.02 < p95[0.0], p95
+    assert p95[1.0] <= 0.003 < 0.02 < p95[0.0], p95
+    assert model.settings.recognition.leader_offset_time == 1.0
 
 
 def test_sensor_noise_where_two_demonstrations_leader_paths_coincide():

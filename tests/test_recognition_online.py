@@ -816,13 +816,58 @@ def test_a_constant_leader_offset_is_estimated_and_taken_off(peg, offset_mm):
     moved = e.t > 12.0
     err = np.linalg.norm(estimate[moved] - offset, axis=1)
     assert err.max() < 1e-3, err.max()
-    # off by default: the observations are taken as they come
-    plain = Recognizer(model.database, model.sample_period, model.settings.recognition)
+    # what is taken off is the estimate shortened by leader_offset_deadband, in its direction
+    dead = settings.leader_offset_deadband
+    est, applied = recognizer.leader_offset[0], recognizer.applied_leader_offset[0]
+    assert dead == 0.0005 and np.linalg.norm(est) > 5 * dead
+    np.testing.assert_allclose(applied, est * (1.0 - dead / np.linalg.norm(est)), rtol=1e-12, atol=1e-15)
+    recognizer.leader_offset[0, 0] = recognizer.applied_leader_offset[0, 0] = 1.0  # copies: the state is kept
+    assert np.all(recognizer.leader_offset[0] == est) and np.all(recognizer.applied_leader_offset[0] == applied)
+    # with leader_offset_time 0 the observations are taken as they come
+    plain = Recognizer(model.database, model.sample_period, settings.replace(leader_offset_time=0.0))
     for i in range(200):
         plain.observe(e.t[i], states[i])
-    assert np.all(plain.leader_offset == 0.0)
+    assert np.all(plain.leader_offset == 0.0) and np.all(plain.applied_leader_offset == 0.0)
     recognizer.reset()
-    assert np.all(recognizer.leader_offset == 0.0)
+    assert np.all(recognizer.leader_offset == 0.0) and np.all(recognizer.applied_leader_offset == 0.0)
+
+
+def test_each_leader_arm_s_offset_is_estimated_on_its_own():
+    # two leader arms registered differently (the endoscope task: two tools lead, the camera follows):
+    # each arm's estimate converges on its own offset (0.1 mm at most by the end; 3.6 and 4 mm here)
+    demos = endoscope_task()
+    model = fit(demos)
+    offsets = np.array([[0.003, 0.0, -0.002], [0.0, -0.004, 0.0]])
+    e = simulate_operator(demos, 1, OperatorProfile(), rate=125.0)
+    states = e.states.copy()
+    for a in range(2):
+        states[:, POSE_SIZE * a : POSE_SIZE * a + 3] += offsets[a]
+    recognizer = Recognizer(model.database, model.sample_period, model.settings.recognition)
+    for i in range(len(e.t)):
+        recognizer.observe(e.t[i], states[i])
+    assert recognizer.leader_offset.shape == (2, 3)
+    assert np.linalg.norm(recognizer.leader_offset - offsets, axis=1).max() < 2e-4
+    norms = np.linalg.norm(recognizer.leader_offset, axis=1, keepdims=True)
+    dead = model.settings.recognition.leader_offset_deadband
+    np.testing.assert_allclose(recognizer.applied_leader_offset, recognizer.leader_offset * (1 - dead / norms))
+
+
+def test_an_offset_estimate_within_the_deadband_changes_nothing(peg):
+    # a leader retracing a demonstration without any offset reads as a tenth or two of a millimetre of it
+    # (0.1-0.43 mm over the eight seeds' 56 executions): within leader_offset_deadband none is taken off,
+    # and every answer is the one without the estimate (taking 0.15 mm off had cost 0.6 to 1.7 mm p95 here)
+    demos, model = peg
+    e = simulate_operator(demos, 1, OperatorProfile(), rate=125.0)
+    on = Recognizer(model.database, model.sample_period, model.settings.recognition)
+    off = Recognizer(model.database, model.sample_period, model.settings.recognition.replace(leader_offset_time=0.0))
+    assert on.settings.leader_offset_time == 1.0  # on by default
+    norms = np.zeros(len(e.t))
+    for i in range(len(e.t)):
+        a, b = on.observe(e.t[i], e.states[i]), off.observe(e.t[i], e.states[i])
+        assert (a.demo, a.status, a.time, a.rate, a.margin) == (b.demo, b.status, b.time, b.rate, b.margin), i
+        norms[i] = np.linalg.norm(on.leader_offset[0])
+        assert np.all(on.applied_leader_offset == 0.0)
+    assert 0.0 < norms.max() < on.settings.leader_offset_deadband  # estimated all the same
 
 
 def test_the_offset_estimate_is_bounded_and_a_leader_far_off_is_still_unknown(peg):

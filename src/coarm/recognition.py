@@ -178,13 +178,18 @@ class RecognitionSettings(SettingsBase):
         low_open=True,
     )  # fmt: skip
     leader_offset_time: float = setting(
-        0.0, "estimate a constant offset of the leader's positions online (a calibration error): the residual "
+        1.0, "estimate a constant offset of the leader's positions online (a calibration error): the residual "
         "of the recognized match, averaged over this long, is taken off every observation (0: off)", unit="s",
         low=0.0,
     )  # fmt: skip
     leader_offset_max: float = setting(
         0.01, "... and that estimate stays within this distance of zero, per leader arm", unit="m", low=0.0
     )
+    leader_offset_deadband: float = setting(
+        0.0005, "... but only its part beyond this distance is taken off: a leader retracing a demonstration "
+        "reads as a few tenths of a millimetre of offset, which is its own spread, not a calibration error",
+        unit="m", low=0.0,
+    )  # fmt: skip
     max_gap: float = setting(
         0.25,
         "longest gap between valid leader samples bridged by interpolation; a stream must tick at least "
@@ -1930,7 +1935,11 @@ class Recognizer:
     as equal, so in a demonstrated dwell, where the leader's pose cannot tell the
     time, the motion model advances the phase with elapsed time, at most to the
     end of the dwell, where the samples of the next motion no longer match a
-    leader that has not moved.
+    leader that has not moved. A constant offset of the leader's positions (a
+    calibration error) is estimated from the recognized match's residual over
+    ``leader_offset_time`` (:attr:`leader_offset`), and its part beyond
+    ``leader_offset_deadband`` is taken off every observation
+    (:attr:`applied_leader_offset`).
 
     Parameters
     ----------
@@ -2002,12 +2011,13 @@ class Recognizer:
             self._measure_speed,
         )  # fmt: skip
         self._summary = np.zeros(3)
-        # the leader's estimated position offset per arm (leader_offset_time), and scratch for its update
-        self.leader_offset = np.zeros((db.n_arms, 3))
-        self._residual = np.zeros(3)
-        self._tangent = np.zeros(3)
+        # the leader's estimated position offset per arm (leader_offset_time), and the part of it taken off
+        # the observations (beyond leader_offset_deadband): Python floats, updated at every answer
+        self._offset = [[0.0, 0.0, 0.0] for _ in range(db.n_arms)]
+        self._applied_offset = [[0.0, 0.0, 0.0] for _ in range(db.n_arms)]
+        self._offset_applied = False  # any arm's applied offset non-zero: the window is corrected
         # the leader's pose smoothed over EVIDENCE_SMOOTHING, whose motion weighs the evidence between demos
-        self._smoothed_leader = np.zeros(db.sample_state.shape[1])
+        self._smoothed_leader = [0.0] * db.sample_state.shape[1]  # Python floats: read and written per answer
         self.reset()
         if self.backend == "numba":
             self._warm_up()
@@ -2048,7 +2058,9 @@ class Recognizer:
         self._clock = 0.0
         self._demo = 0
         self._last_grid = -math.inf
-        self.leader_offset[:] = 0.0
+        for offset in (*self._offset, *self._applied_offset):
+            offset[:] = (0.0, 0.0, 0.0)
+        self._offset_applied = False
         self._smoothed_leader[0] = math.nan  # set from the first answer's pose
 
     def observe(self, t, state):
@@ -2077,20 +2089,37 @@ class Recognizer:
         step = min(dt, self.settings.max_gap)
         window = obs.window()  # refilled from the ring at every call: ours to correct in place
         estimate = self.settings.leader_offset_time > 0.0
-        if estimate:
-            for a in range(self.leader_offset.shape[0]):
-                window[:, POSE_SIZE * a : POSE_SIZE * a + 3] -= self.leader_offset[a]
+        if self._offset_applied:
+            for a, applied in enumerate(self._applied_offset):
+                window[:, POSE_SIZE * a : POSE_SIZE * a + 3] -= applied
         if self._update(window, step, dt):
             self._last_grid = obs.grid_elapsed
             if estimate:
                 self._estimate_offset(window[-1], step)
         return r
 
+    @property
+    def leader_offset(self):
+        """ndarray, shape (L, 3): the estimated offset of each leader arm's position, m (a copy).
+
+        Zero with ``leader_offset_time`` 0, and after :meth:`reset`.
+        """
+        return np.array(self._offset)
+
+    @property
+    def applied_leader_offset(self):
+        """ndarray, shape (L, 3): the part of :attr:`leader_offset` taken off the observations, m (a copy).
+
+        The estimate shortened by ``leader_offset_deadband`` (zero within it).
+        """
+        return np.array(self._applied_offset)
+
     def _estimate_offset(self, y, dt):
         """Move the leader offset towards the recognized match's residual (``leader_offset_time``).
 
-        The residual of the corrected pose ``y`` to the state of the recognized
-        track's run is what the offset has not yet taken up; an exponential
+        The residual of the observed pose (``y`` is corrected: the applied
+        offset is added back) less the estimate, to the state of the recognized
+        track's run, is what the estimate has not yet taken up; an exponential
         average of it over ``leader_offset_time`` seconds converges on a
         constant offset across the leader's path (along the path an offset
         reads as a timing error, so it shows where the path turns) and averages
@@ -2102,40 +2131,56 @@ class Recognizer:
         estimate moves at most ``match_tolerance`` per ``leader_offset_time``. Not after a switch or
         jump (the match may be the old one's), nor past ``leader_offset_max``:
         a leader that wanders off the demonstrations must still become unknown.
+        Only the estimate's part beyond ``leader_offset_deadband`` is taken off
+        the observations: a leader retracing a demonstration without any offset
+        reads as a tenth to a few tenths of a millimetre of it (its own spread
+        about the path), and taking that off changes matches for nothing.
         """
         s = self.settings
         r = self.result
         run = self._run[r.demo]
         if run < 0 or r.switched or r.jumped:
             return
-        states = self._run_state
-        state = states[run]
-        # where the demonstrated leader moves, a residual along the path is a timing error (a track a little
+        # on Python floats, three coordinates at a time: every step here is cheaper than a NumPy call.
+        # Where the demonstrated leader moves, a residual along the path is a timing error (a track a little
         # behind or ahead), not offset: only its part across the path, whose direction the run's neighbours
         # in time give, counts; in a dwell every sample is the one pose, and the whole residual counts
+        states = self._run_state
         moving = self._run_speed[run] >= self._measure_speed
         after, before = self._run_next[run], self._run_prev[run]
-        ahead = states[after] if after >= 0 else state
-        behind = states[before] if before >= 0 else state
+        here = states[run].tolist()
+        ahead = states[after].tolist() if after >= 0 else here
+        behind = states[before].tolist() if before >= 0 else here
+        seen = y.tolist()
         gain = min(dt / s.leader_offset_time, 1.0)
-        for a in range(self.leader_offset.shape[0]):
+        tol, bound, dead = s.match_tolerance, s.leader_offset_max, s.leader_offset_deadband
+        applied_any = False
+        for a, (est, used) in enumerate(zip(self._offset, self._applied_offset)):
             o = POSE_SIZE * a
-            np.subtract(y[o : o + 3], state[o : o + 3], out=self._residual)
-            np.subtract(ahead[o : o + 3], behind[o : o + 3], out=self._tangent)
-            length = math.sqrt(float(self._tangent @ self._tangent))
-            if moving and length > 0.0:
-                self._tangent /= length
-                self._residual -= float(self._residual @ self._tangent) * self._tangent
+            ex, ey, ez = est
+            rx = seen[o] - here[o] + used[0] - ex
+            ry = seen[o + 1] - here[o + 1] + used[1] - ey
+            rz = seen[o + 2] - here[o + 2] + used[2] - ez
+            tx, ty, tz = ahead[o] - behind[o], ahead[o + 1] - behind[o + 1], ahead[o + 2] - behind[o + 2]
+            length2 = tx * tx + ty * ty + tz * tz
+            if moving and length2 > 0.0:
+                along = (rx * tx + ry * ty + rz * tz) / length2
+                rx, ry, rz = rx - along * tx, ry - along * ty, rz - along * tz
             # a residual beyond the match tolerance is as likely a timing error (a track lagging a leader
             # that resumes) as offset: it counts as the tolerance, in its direction (a robust average)
-            size = math.sqrt(float(self._residual @ self._residual))
-            if size > s.match_tolerance:
-                self._residual *= s.match_tolerance / size
-            offset = self.leader_offset[a]
-            offset += gain * self._residual
-            norm = math.sqrt(float(offset @ offset))
-            if norm > s.leader_offset_max:
-                offset *= s.leader_offset_max / norm
+            size = math.sqrt(rx * rx + ry * ry + rz * rz)
+            k = gain * (tol / size if size > tol else 1.0)
+            ex, ey, ez = ex + k * rx, ey + k * ry, ez + k * rz
+            norm = math.sqrt(ex * ex + ey * ey + ez * ez)
+            if norm > bound:
+                f = bound / norm
+                ex, ey, ez, norm = ex * f, ey * f, ez * f, bound
+            est[0], est[1], est[2] = ex, ey, ez
+            # the deadband shortens the estimate, continuously: no step in the correction as it crosses it
+            keep = (norm - dead) / norm if norm > dead else 0.0
+            used[0], used[1], used[2] = ex * keep, ey * keep, ez * keep
+            applied_any = applied_any or keep > 0.0
+        self._offset_applied = applied_any
 
     def _evidence(self, y, dt):
         """How much this answer counts as evidence between demonstrations, 0-1: the leader's motion.
@@ -2149,10 +2194,11 @@ class Recognizer:
         """
         p = self._smoothed_leader
         if math.isnan(p[0]):
-            p[:] = y
+            p[:] = y.tolist()
             return 0.0
         if dt <= 0.0:
             return 0.0
+        y = y.tolist()  # a handful of numbers: on Python floats every step is cheaper than NumPy indexing
         alpha = min(dt / EVIDENCE_SMOOTHING, 1.0)
         n_arms, wp, wq = self.database.n_arms, self.database.position_weight, self.database.orientation_weight
         moved = 0.0
