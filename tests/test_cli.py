@@ -460,6 +460,27 @@ def test_follow_debug_shows_the_traceback(files, tmp_path):
     assert r.returncode != 0 and "Traceback" in r.stderr and "ModelFileError" in r.stderr and not out.exists()
 
 
+def test_the_command_ends_its_process_at_once_with_everything_out(files, tmp_path, capsys):
+    # the coarm command (cli.run_console) ends its process with os._exit: Python's teardown of numba's
+    # loaded kernels took 0.2-0.35 s of a coarm follow. All it printed and wrote must be out by then,
+    # and its exit status kept
+    import tomllib
+
+    _, model, leader = files
+    scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts == {"coarm": "coarm.cli:run_console"}
+    r = run_coarm(["inspect", model])
+    status, out, _ = main(capsys, "inspect", model)
+    assert r.returncode == status == 0 and r.stdout == out and len(out) > 200
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    r = run_coarm(["follow", model, leader, "-o", a])
+    assert r.returncode == 0 and r.stderr.startswith("coarm follow: wrote"), r.stderr
+    assert main(capsys, "follow", model, leader, "-o", b)[0] == 0
+    assert a.read_bytes() == b.read_bytes()
+    r = run_coarm(["follow", model, tmp_path / "missing.csv", "-o", tmp_path / "c.csv"])
+    assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
 def test_inspect_into_a_closed_pipe_is_quiet(files):
     # `coarm inspect MODEL | head -1`: the reader goes away; no traceback for that
     env = dict(os.environ, PYTHONPATH=str(REPO / "src"))

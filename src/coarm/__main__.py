@@ -1,7 +1,5 @@
 """``python -m coarm`` is the ``coarm`` command."""
 
-import sys
+from .cli import run_console
 
-from .cli import console
-
-sys.exit(console())
+run_console()

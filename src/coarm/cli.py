@@ -826,5 +826,26 @@ _MEMORY_HINTS = {
 
 
 def console():
-    """The ``coarm`` console script and ``python -m coarm``: :func:`main` in a process of its own."""
+    """:func:`main` in a process of its own (the ``coarm`` command): returns the exit status."""
     return main(own_process=True)
+
+
+def run_console():
+    """The ``coarm`` console script and ``python -m coarm``: :func:`console`, then the process ends at once.
+
+    Python's finalization would tear down numba's loaded kernels and LLVM's
+    objects one by one: 0.2-0.35 s after a ``coarm follow`` on this machine, a
+    fifth of the whole process on a 22 s stream, for memory the operating
+    system reclaims in one go. By the time :func:`main` returns, every file a
+    command writes is closed (outputs are written atomically, within the
+    command); stdout and stderr are flushed here. An exception :func:`main`
+    lets through (``--debug``) ends the process the usual way, with its
+    traceback.
+    """
+    status = console()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (BrokenPipeError, OSError, ValueError):  # a reader gone, or a stream closed under us
+        status = status or EXIT_ERROR
+    os._exit(status)
