@@ -179,7 +179,8 @@ class RecognitionSettings(SettingsBase):
     )  # fmt: skip
     leader_offset_time: float = setting(
         1.0, "estimate a constant offset of the leader's positions online (a calibration error): the residual "
-        "of the recognized match, averaged over this long, is taken off every observation (0: off)", unit="s",
+        "of the recognized match, averaged over this long, is taken off every observation (its part beyond the "
+        "deadband below; 0: off)", unit="s",
         low=0.0,
     )  # fmt: skip
     leader_offset_max: float = setting(
