@@ -2201,7 +2201,7 @@ class Recognizer:
             return 0.0
         y = y.tolist()  # a handful of numbers: on Python floats every step is cheaper than NumPy indexing
         alpha = min(dt / EVIDENCE_SMOOTHING, 1.0)
-        n_arms, wp, wq = self.database.n_arms, self.database.position_weight, self.database.orientation_weight
+        n_arms, wp, wq, _ = self._geometry  # the database's arms and pose weights, read once at load
         moved = 0.0
         for a in range(n_arms):
             o = POSE_SIZE * a
