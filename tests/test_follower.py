@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from coarm import cli
+from coarm import Task, cli
 from coarm.compiled import HAVE_NUMBA
 from coarm.demonstrations import ArmTrajectory, Demonstration, DemonstrationSet
 from coarm.evaluation import distinct_mask, score_run
@@ -1697,3 +1697,105 @@ def test_the_standstill_rule_is_off_by_default_as_it_runs_ahead_of_an_operator_s
         ahead[standstill] = score_run(demos, e, run)["overtake_max"]
     assert ahead[0.0] <= 0.02 < 0.04 < ahead[0.1], ahead
     assert model.settings.recognition.tempo_standstill == 0.0
+
+
+# --------------------------------------------------------------------------------------
+# the compiled tick (numba) against the methods it stands for
+
+
+def _two_follower_peg(demos):
+    """The peg transfer with a second follower arm 10 cm aside, its grasper the mirror of the first's."""
+    out = []
+    for d in demos:
+        arm = d.arms["follower"]
+        right_pose = arm.pose.copy()
+        right_pose[:, 0] += 0.1
+        right = ArmTrajectory(pose=right_pose, scalars={"grasper": 0.9 - arm.scalars["grasper"]})
+        out.append(Demonstration(d.label, d.t, {"leader": d.arms["leader"], "left": arm, "right": right}))
+    return DemonstrationSet(out, Task(("leader",), ("left", "right")))
+
+
+def _lockstep(model, t, states, changes, fault=None):
+    """Step a follower with the compiled tick and one with the methods through a stream; assert equal commands.
+
+    ``fault(follower, i)`` may change both followers' states before tick ``i`` (the same way).
+    Returns the compiled follower.
+    """
+    fused, methods = model.follower(**changes), model.follower(**changes)
+    assert fused._fused
+    methods._fused = False
+    for i in range(len(t)):
+        for f in (fused, methods):
+            if fault is not None:
+                fault(f, i)
+            f.step_into(t[i], states[i])
+        for name in ("_pose", "_velocity", "_scalars", "_last_step"):
+            assert np.array_equal(getattr(fused, name), getattr(methods, name), equal_nan=True), (name, i, t[i])
+        assert (fused._rate, fused._nu, fused._status, fused._converging, fused.dmp.demo, fused.guarded_ticks) == (
+            methods._rate, methods._nu, methods._status, methods._converging, methods.dmp.demo, methods.guarded_ticks
+        ), i  # fmt: skip
+        assert np.array_equal(fused.dmp._state, methods.dmp._state, equal_nan=True), i
+    return fused
+
+
+def _jump_the_dmp(at, by):
+    def fault(follower, i):
+        if i == at:
+            follower.dmp._state[0] += by  # the first follower's x: the guard's interpolation takes over
+            follower.dmp._state[3 * follower.n_followers] = np.nan  # and a NaN grasper: held
+
+    return fault
+
+
+def _offset_the_command(at):
+    def fault(follower, i):
+        if i == at:  # a convergence from an offset in every part: position, rotation, scalars and their rates
+            for k, value in enumerate(follower._offset.values()):
+                value[:] = 0.01 * (k + 1)
+            follower._converging = True
+
+    return fault
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="the compiled tick needs numba (pip install 'coarm[fast]')")
+@pytest.mark.parametrize("case", ["intent-change", "limits", "crossfade-no-feedforward", "two-followers",
+                                  "two-leaders"])  # fmt: skip
+def test_the_compiled_tick_gives_the_methods_command_to_the_last_bit(peg, case):
+    """The compiled tick (_tick_loops) and _advance + _read_out: the same command, rate and DMP state, every tick.
+
+    Switches and the convergence after them, the rate capped by velocity, acceleration and scalar rate
+    limits, the guard's interpolation after a fault in the DMP state (finished by the methods) and the
+    scalar guard, pauses without feed-forward, several follower arms each with a grasper, two leaders.
+    """
+    demos, model = peg
+    fault = None
+    changes = {}
+    if case == "intent-change":
+        e = standard_executions(demos)["intent-change"]
+        t, states = e.t, e.states
+        fault = _offset_the_command(len(t) // 4)
+    elif case == "limits":
+        t, states = leader_along(demos[0], [(15.5, 0.0, 15.5), (2.5, 13.0, 15.5), (3.0, 15.5, 18.5)])
+        changes = {"max_linear_velocity": 0.02, "max_angular_velocity": 0.3, "max_scalar_rate_factor": 0.25,
+                   "max_linear_acceleration": 0.2}  # fmt: skip
+        fault = _jump_the_dmp(len(t) // 3, 0.05)
+    elif case == "crossfade-no-feedforward":
+        e = standard_executions(demos)["slow-pauses"]
+        t, states = e.t[:6000], e.states[:6000]
+        changes = {"switching": "crossfade", "feedforward": False}
+    elif case == "two-followers":
+        two = _two_follower_peg(demos)
+        model = fit(two)
+        e = standard_executions(two)["intent-change"]
+        t, states = e.t[::2], e.states[::2]  # 250 Hz
+        fault = _jump_the_dmp(len(t) // 2, -0.03)
+    else:
+        endoscope = endoscope_task()
+        model = fit(endoscope)
+        e = standard_executions(endoscope)["fast"]
+        t, states = e.t, e.states
+    fused = _lockstep(model, t, states, changes, fault)
+    if case in ("limits", "two-followers"):
+        assert fused.guarded_ticks > 0  # the guard had something to do
+    if case in ("intent-change", "two-followers"):
+        assert fused.recognizer.result.updates > 0

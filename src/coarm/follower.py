@@ -60,7 +60,7 @@ import numpy as np
 
 from ._settings import SettingsBase, setting
 from .compiled import jit
-from .dmp import DMPIntegrator
+from .dmp import DMPIntegrator, _step_kernel
 from .errors import InputError
 from .geometry import (
     DEFAULT_ORIENTATION_WEIGHT,
@@ -347,9 +347,9 @@ class Follower:
         self.labels = tuple(model.labels)
         self.durations = np.asarray(dm.duration, dtype=float)
         self._d = dm.n_linear
-        self._pose = np.zeros((self.n_followers, POSE_SIZE))
-        self._velocity = np.zeros((self.n_followers, 6))
-        self._scalars = np.zeros(self.n_scalars)
+        # the command's state in one flat buffer (layout: _buffer_layout), which the compiled tick
+        # writes in place; the arrays the methods use (_pose, _velocity, _offset, ...) are views of it
+        self._buffer = np.zeros(_buffer_layout(self.n_followers, self.n_scalars)["size"])
         self._bind_views()
         self._nan_state = np.full(model.database.sample_state.shape[1], np.nan)
         #: The shape every leader state must have: ``(7 L,)``.
@@ -376,14 +376,19 @@ class Follower:
             dm.sample_value[off[j] : off[j + 1], : 3 * self.n_followers].reshape(-1, self.n_followers, 3)
             for j in range(dm.n_demos)
         ]
-        self._warm_up_switch()
-        a, sc = self.n_followers, self.n_scalars
-        self._offset = {
-            "position": np.zeros((a, 3)), "velocity": np.zeros((a, 3)), "rotation": np.zeros((a, 3)),
-            "spin": np.zeros((a, 3)), "scalars": np.zeros(sc), "scalar_rates": np.zeros(sc),
-        }  # fmt: skip
-        self._command = np.zeros((a, POSE_SIZE))
         self._converging = False
+        # the compiled tick (numba): the rate, the DMP step and the command in one call; the methods it
+        # stands for (_advance, _read_out) remain the reference, and the path of the NumPy backend
+        self._fused = _tick_kernel is not None and self.dmp.backend == "numba" and s.synthesis == "dmp"
+        self._buffer_starts = np.array(list(_buffer_layout(self.n_followers, self.n_scalars).values()), np.int64)
+        self._tick_parameters = np.array([
+            s.rate_slew, s.max_linear_acceleration, float(s.speed_adaptation), s.max_linear_velocity,
+            s.max_angular_velocity, s.convergence_time,
+        ])  # fmt: skip
+        guard = zip(self._scalar_guard, self._scalar_inverse)
+        table = [[low, high, limit, inverse] for (low, high, limit), inverse in guard]
+        self._scalar_table = np.array(table).reshape(-1, 4)
+        self._warm_up_switch()
         self._target_a = np.zeros((self.n_followers, 3))
         self._target_b = np.zeros((self.n_followers, 3))
         self.reset()
@@ -403,13 +408,12 @@ class Follower:
         self._started = False
         self._held_phase = 0.0
         self._leader_phase = 0.0
-        self._last_step = [0.0, 0.0, 0.0, 0.0]
+        self._last_step[:] = 0.0
         self.backward_ticks = 0
         self.gap_ticks = 0
         self.guarded_ticks = 0
-        if hasattr(self, "_offset"):
-            for value in self._offset.values():
-                value[:] = 0.0
+        for value in self._offset.values():
+            value[:] = 0.0
         self._converging = False
         self._read_out()
 
@@ -503,8 +507,30 @@ class Follower:
         if rec.status != WAITING and rec.demo == dmp.demo:
             self._leader_phase = rec.phase
         target = self._target_rate(rec) if status == FOLLOWING else 0.0
-        self._advance(dt, target, rec)
-        self._read_out(dt)
+        if self._fused and dt > 0.0:
+            self._fused_tick(dt, target, rec)
+        else:
+            self._advance(dt, target, rec)
+            self._read_out(dt)
+
+    def _fused_tick(self, dt, target, rec):
+        """:meth:`_advance` then :meth:`_read_out` for a tick of ``dt`` > 0, as one compiled call (numba)."""
+        dmp = self.dmp
+        dm = dmp.dmps
+        converging = self._converging
+        self._rate, self._nu, self._converging, guarded, fallback = _tick_kernel(
+            self._buffer, self._buffer_starts, self.n_followers, self.n_scalars, dt, target, rec.rate,
+            self._leader_phase, self._rate, converging, self._tick_parameters, self._scalar_table, dmp._state,
+            dmp._out, dmp._demo, dmp._d, dmp._meta, dmp._basis_offset, dmp._weights, dmp._goals, dm.alpha_z,
+            dm.beta_z, dmp.settings.crossfade_time,
+        )  # fmt: skip
+        if guarded:
+            self.guarded_ticks += guarded
+        if fallback:
+            # an arm's target beyond the velocity limits: the guard's interpolation, as the methods do it
+            self._guard(dt, self._command if converging else dmp.pose)
+            self._command_scalars(dt, self._scalar_targets.tolist())
+            self._limit_velocity()
 
     def _begin_tick(self, t, leader_state):
         """What every follower's :meth:`step_into` does first: the input checks, the time rules, the observation.
@@ -683,17 +709,18 @@ class Follower:
         rate = min(rate, self._rate_limit(lin, ang, load))
         # the DMP step moves at the path speed of its end (semi-implicit Euler): allow for the growth of
         # the path speed over this step, extrapolated along the path from the last step
-        last = self._last_step  # [path speeds lin, ang, scalar load at its start, demo seconds it travelled]
-        d_lin, d_ang, d_load = lin - last[0], ang - last[1], load - last[3]
-        if last[2] > 1e-9:
-            grow = rate * dt / last[2]
+        # the last step: path speeds lin, ang at its start, demo seconds it travelled, scalar load at its start
+        last_lin, last_ang, travelled, last_load = self._last_step.tolist()
+        d_lin, d_ang, d_load = lin - last_lin, ang - last_ang, load - last_load
+        if travelled > 1e-9:
+            grow = rate * dt / travelled
             if d_lin > 0.0 or d_ang > 0.0:
                 rate = min(rate, self._rate_limit(lin + max(d_lin, 0.0) * grow, ang + max(d_ang, 0.0) * grow))
             if d_load > 0.0:  # inline, as it is rarely the binding limit: min(rate, 1 / grown load)
                 grown = load + d_load * grow
                 if rate * grown > 1.0:
                     rate = 1.0 / grown
-        last[0], last[1], last[2], last[3] = lin, ang, rate * dt, load
+        self._last_step[:] = (lin, ang, rate * dt, load)
         self._rate = rate
         if s.synthesis == "dmp":
             self._nu = 1.0 / rate if rate > 1.0 / NU_HALTED else NU_HALTED
@@ -719,14 +746,7 @@ class Follower:
             Demonstration seconds per second (``inf``: no limit).
         """
         v_max, w_max = self._limits
-        limit = math.inf
-        if v_max > 0.0 and lin > 0.0:
-            limit = v_max / lin
-        if w_max > 0.0 and ang > 0.0:
-            limit = min(limit, w_max / ang)
-        if load > 0.0:
-            limit = min(limit, 1.0 / load)
-        return limit
+        return _rate_limit(lin, ang, load, v_max, w_max)
 
     def _ambiguous(self, rec):
         """Two demonstrations nearly tied whose follower targets differ: wait rather than guess."""
@@ -1022,9 +1042,30 @@ class Follower:
 
     #: Read-only views handed out, and the internal (writable) arrays they show.
     _READ_ONLY_VIEWS = (("_pose_view", "_pose"), ("_scalars_view", "_scalars"), ("_velocity_view", "_velocity"))
+    #: The views of ``_buffer`` the methods work on (made again after a copy).
+    _BUFFER_VIEWS = ("_pose", "_velocity", "_scalars", "_command", "_offset", "_last_step", "_scalar_targets")
 
     def _bind_views(self):
-        """Make the read-only views of the command buffers (at construction and after a copy)."""
+        """Make the views of the command buffer and the read-only ones handed out (at construction, after a copy)."""
+        a, sc = self.n_followers, self.n_scalars
+        lay = _buffer_layout(a, sc)
+        buf = self._buffer
+
+        def part(name, shape):
+            start = lay[name]
+            return buf[start : start + math.prod(shape)].reshape(shape)
+
+        self._pose = part("pose", (a, POSE_SIZE))
+        self._velocity = part("velocity", (a, 6))
+        self._scalars = part("scalars", (sc,))
+        self._command = part("command", (a, POSE_SIZE))
+        self._offset = {
+            "position": part("offset_position", (a, 3)), "velocity": part("offset_velocity", (a, 3)),
+            "rotation": part("offset_rotation", (a, 3)), "spin": part("offset_spin", (a, 3)),
+            "scalars": part("offset_scalars", (sc,)), "scalar_rates": part("offset_scalar_rates", (sc,)),
+        }  # fmt: skip
+        self._last_step = part("last_step", (4,))
+        self._scalar_targets = part("scalar_targets", (sc,))
         for view, base in self._READ_ONLY_VIEWS:
             if hasattr(self, base):
                 v = getattr(self, base).view()
@@ -1037,6 +1078,8 @@ class Follower:
         # leave them out and make them again (the DMP integrators do the same for theirs)
         state = self.__dict__.copy()
         for view, _ in self._READ_ONLY_VIEWS:
+            state.pop(view, None)
+        for view in self._BUFFER_VIEWS:
             state.pop(view, None)
         return state
 
@@ -1052,7 +1095,17 @@ class Follower:
         self._warm_up_switch()
 
     def _warm_up_switch(self):
-        """Compile the switch's nearest-sample search now (numba), not at the first switch."""
+        """Compile the switch's nearest-sample search and the tick now (numba), not on the first ticks."""
+        if self._fused:
+            # on scratch copies of the buffers, with the argument types of the tick (a bool, Python numbers)
+            dmp = self.dmp
+            dm = dmp.dmps
+            _tick_kernel(
+                self._buffer.copy(), self._buffer_starts, self.n_followers, self.n_scalars, 1e-3, 1.0, 1.0, 0.0,
+                0.0, True, self._tick_parameters, self._scalar_table, dmp._state.copy(), dmp._out.copy(), 0, dmp._d,
+                dmp._meta, dmp._basis_offset, dmp._weights, dmp._goals, dm.alpha_z, dm.beta_z,
+                dmp.settings.crossfade_time,
+            )  # fmt: skip
         if self.dmp.backend == "numba":
             # on a writable array, as the tick passes its pose buffer: numba compiles read-only
             # arrays as another type, and the first switch would compile again on the control path
@@ -1183,6 +1236,265 @@ class Follower:
         if len(states) != len(t):
             raise InputError(f"t has {len(t)} time stamps but states has {len(states)} rows: one row per tick")
         return t, states
+
+
+def _buffer_layout(n_arms, n_scalars):
+    """Start of each part of a follower's command buffer (``Follower._buffer``), and its ``size``.
+
+    Per follower arm ``A`` and scalar channel ``S``: the command (pose ``7A``,
+    velocity ``6A``, scalars ``S``), the converged target ``7A``, the decaying
+    offset from the DMP (position, its velocity, rotation vector, its spin:
+    ``3A`` each; scalars and their rates: ``S`` each), the last step's path speeds
+    (4) and the scalar channels' targets (``S``, where the compiled tick leaves
+    them for the guard's interpolation).
+    """
+    a, sc = n_arms, n_scalars
+    parts = (("pose", 7 * a), ("velocity", 6 * a), ("scalars", sc), ("command", 7 * a), ("offset_position", 3 * a),
+             ("offset_velocity", 3 * a), ("offset_rotation", 3 * a), ("offset_spin", 3 * a), ("offset_scalars", sc),
+             ("offset_scalar_rates", sc), ("last_step", 4), ("scalar_targets", sc))  # fmt: skip
+    out, start = {}, 0
+    for name, size in parts:
+        out[name] = start
+        start += size
+    out["size"] = start
+    return out
+
+
+#: Indices of the settings in the compiled tick's parameter array (:meth:`Follower._tick_parameters`).
+_P_RATE_SLEW, _P_MAX_ACCELERATION, _P_SPEED_ADAPTATION, _P_V_MAX, _P_W_MAX, _P_CONVERGENCE_TIME = range(6)
+
+
+def _python_min(a, b):
+    """``min(a, b)`` as Python's builtin has it (the first unless the second is smaller): the same with NaN."""
+    return b if b < a else a
+
+
+def _python_max(a, b):
+    """``max(a, b)`` as Python's builtin has it (the first unless the second is larger)."""
+    return b if b > a else a
+
+
+def _tick_loops(buf, lay, a, sc, dt, target, leader_rate, leader_phase, rate, converging, params, scalar_table,
+                state, out, j, d, meta, basis_offset, weights, goals, alpha_z, beta_z, crossfade):  # fmt: skip
+    """One tick of the replaying follower after recognition, in scalar loops (source of the compiled tick).
+
+    The twin of :meth:`Follower._advance` followed by :meth:`Follower._read_out`
+    for a tick of ``dt > 0`` with ``synthesis="dmp"``, with the same operations
+    in the same order, so that the two give the same command to the last bit
+    (a test checks it): the rate slewed toward ``target`` within the catch-up
+    bound and the limits, the DMP step (:func:`coarm.dmp._step_loops`), the
+    convergence's decaying offset, the guard and the scalar channels' limits,
+    and the velocity limits. Where the guard would interpolate toward a pose
+    beyond the velocity limits (a damaged model, a numerical fault) it stops
+    before writing the command and says so: :meth:`Follower._fused_tick` then
+    finishes the tick with the Python methods.
+
+    Parameters
+    ----------
+    buf : ndarray, shape (n,)
+        The follower's command buffer (``lay``: its parts' starts, :func:`_buffer_layout`'s order).
+    a, sc : int
+        Follower arms and scalar channels.
+    dt, target, leader_rate, leader_phase, rate : float
+        The tick's step (s, > 0), the rate the speed law asks for, the recognized operator's
+        rate, the leader phase, the follower's rate before the tick.
+    converging : bool
+        Whether the command converges onto the DMP (after a switch).
+    params : ndarray, shape (6,)
+        rate_slew, max_linear_acceleration, speed_adaptation (1 or 0), max_linear_velocity,
+        max_angular_velocity, convergence_time.
+    scalar_table : ndarray, shape (S, 4)
+        Per scalar channel: demonstrated low and high, rate limit, 1 / rate limit (0: none).
+    state, out, j, d, meta, basis_offset, weights, goals, alpha_z, beta_z, crossfade
+        The DMP integrator's, as :func:`coarm.dmp._step_loops` takes them.
+
+    Returns
+    -------
+    rate, nu : float
+        The follower's new rate and speed factor.
+    converging : bool
+    guarded : int
+        Ticks to count in ``guarded_ticks`` (the scalar guard acted: 1).
+    fallback : bool
+        The guard must interpolate: the pose, velocity and scalars of the command are not yet written.
+    """
+    s_i = 4 * d + 13 * a  # the DMP state's progress clock s
+    tau = meta[j, 0]
+    v_max, w_max = params[_P_V_MAX], params[_P_W_MAX]
+    # path speeds at rate 1 (DMPIntegrator.path_speeds)
+    lin = ang = load = 0.0
+    for arm in range(a):
+        z0, z1, z2 = state[d + 3 * arm], state[d + 3 * arm + 1], state[d + 3 * arm + 2]
+        lin = _python_max(lin, z0 * z0 + z1 * z1 + z2 * z2)
+        e = 2 * d + 4 * a + 3 * arm
+        e0, e1, e2 = state[e], state[e + 1], state[e + 2]
+        ang = _python_max(ang, e0 * e0 + e1 * e1 + e2 * e2)
+    for k in range(sc):
+        r = abs(state[d + 3 * a + k]) * scalar_table[k, 3]
+        if r > load:
+            load = r
+    lin, ang, load = math.sqrt(lin) / tau, math.sqrt(ang) / tau, load / tau
+    # the rate (Follower._advance)
+    step = params[_P_RATE_SLEW] * dt
+    if params[_P_MAX_ACCELERATION] > 0.0 and lin > 0.0:
+        step = _python_min(step, params[_P_MAX_ACCELERATION] * dt / lin)
+    if target > 0.0 and params[_P_SPEED_ADAPTATION] > 0.0:
+        behind = (leader_phase - state[s_i] / tau) * tau
+        if behind > 0.0:
+            half = 0.5 * step
+            excess = _python_min(behind / dt, math.sqrt(2.0 * step * behind / dt + half * half) - half)
+            if target > leader_rate + excess:
+                target = leader_rate + excess
+    if target > rate + step:
+        rate += step
+    elif target < rate - step:
+        rate -= step
+    else:
+        rate = target
+    rate = _python_min(rate, _rate_limit_loops(lin, ang, load, v_max, w_max))
+    last = lay[10]
+    d_lin, d_ang, d_load = lin - buf[last], ang - buf[last + 1], load - buf[last + 3]
+    if buf[last + 2] > 1e-9:
+        grow = rate * dt / buf[last + 2]
+        if d_lin > 0.0 or d_ang > 0.0:
+            grown_lin = lin + _python_max(d_lin, 0.0) * grow
+            grown_ang = ang + _python_max(d_ang, 0.0) * grow
+            rate = _python_min(rate, _rate_limit_loops(grown_lin, grown_ang, 0.0, v_max, w_max))
+        if d_load > 0.0:
+            grown = load + d_load * grow
+            if rate * grown > 1.0:
+                rate = 1.0 / grown
+    buf[last], buf[last + 1], buf[last + 2], buf[last + 3] = lin, ang, rate * dt, load
+    nu = 1.0 / rate if rate > 1.0 / NU_HALTED else NU_HALTED
+    _step_kernel(state, dt, 0.0 if nu >= NU_HALTED else 1.0 / nu, j, d, a, meta, basis_offset, weights, goals,
+                 alpha_z, beta_z, crossfade, out)  # fmt: skip
+    # the command (Follower._read_out)
+    pose, vel, scal, cmd = lay[0], lay[1], lay[2], lay[3]
+    target_start = 0  # the DMP's pose in its read-out, or the converged target in the buffer
+    source = out
+    if converging:
+        # the offset's exact critically damped decay (Follower._decay_offset)
+        w = 1.0 / params[_P_CONVERGENCE_TIME]
+        c = math.exp(-w * dt)
+        wdt = w * dt
+        size = 0.0
+        for e_part, v_part, n in ((4, 5, 3 * a), (6, 7, 3 * a), (8, 9, sc)):
+            e0, v0 = lay[e_part], lay[v_part]
+            for i in range(n):
+                ei, vi = buf[e0 + i], buf[v0 + i]
+                drive = vi + w * ei
+                ei = (ei + drive * dt) * c
+                vi = (vi - wdt * drive) * c
+                buf[e0 + i], buf[v0 + i] = ei, vi
+                size = _python_max(_python_max(size, abs(ei)), abs(vi) / w)
+        if size < 1e-9:
+            for i in range(lay[4], lay[10]):
+                buf[i] = 0.0
+            converging = False
+        # the DMP pose plus the offset, exp(rotation / 2) * q_dmp (Follower._converged_target)
+        for arm in range(a):
+            e, r = lay[4] + 3 * arm, lay[6] + 3 * arm
+            hx, hy, hz = 0.5 * buf[r], 0.5 * buf[r + 1], 0.5 * buf[r + 2]
+            angle = math.sqrt(hx * hx + hy * hy + hz * hz)
+            sinc = math.sin(angle) / angle if angle > 1e-6 else 1.0 - angle * angle / 6.0
+            w1, x1, y1, z1 = math.cos(angle), hx * sinc, hy * sinc, hz * sinc
+            p = 7 * arm
+            w2, x2, y2, z2 = out[p + 3], out[p + 4], out[p + 5], out[p + 6]
+            o = cmd + 7 * arm
+            buf[o] = out[p] + buf[e]
+            buf[o + 1] = out[p + 1] + buf[e + 1]
+            buf[o + 2] = out[p + 2] + buf[e + 2]
+            buf[o + 3] = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+            buf[o + 4] = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+            buf[o + 5] = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+            buf[o + 6] = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+        target_start = cmd
+        source = buf
+    for i in range(6 * a):
+        buf[vel + i] = out[7 * a + i]
+    targets = lay[11]
+    for k in range(sc):
+        buf[targets + k] = state[3 * a + k]
+    if converging:
+        for arm in range(a):
+            for m in range(3):
+                buf[vel + 6 * arm + m] += buf[lay[5] + 3 * arm + m]
+                buf[vel + 6 * arm + 3 + m] += buf[lay[7] + 3 * arm + m]
+        for k in range(sc):
+            buf[targets + k] = buf[targets + k] + buf[lay[8] + k]
+    # the guard (Follower._guard): every arm within the velocity limits, or the Python guard interpolates
+    for arm in range(a):
+        p, q = target_start + 7 * arm, pose + 7 * arm
+        dx, dy, dz = source[p] - buf[q], source[p + 1] - buf[q + 1], source[p + 2] - buf[q + 2]
+        step_length = math.sqrt(dx * dx + dy * dy + dz * dz)
+        dot = abs(source[p + 3] * buf[q + 3] + source[p + 4] * buf[q + 4] + source[p + 5] * buf[q + 5]
+                  + source[p + 6] * buf[q + 6])  # fmt: skip
+        angle = 2.0 * math.acos(_python_min(dot, 1.0)) if dot == dot else math.inf
+        fine = step_length == step_length and (v_max <= 0.0 or step_length <= v_max * dt * (1.0 + 1e-6) + 1e-12)
+        fine = fine and (w_max <= 0.0 or angle <= w_max * dt * (1.0 + 1e-6) + 1e-12)
+        if not fine:
+            return rate, nu, converging, 0, True
+    for arm in range(a):
+        for m in range(7):
+            buf[pose + 7 * arm + m] = source[target_start + 7 * arm + m]
+    # the scalar channels (Follower._command_scalars)
+    limited = False
+    for k in range(sc):
+        x, old = buf[targets + k], buf[scal + k]
+        low, high, limit = scalar_table[k, 0], scalar_table[k, 1], scalar_table[k, 2]
+        if not low <= x <= high:
+            if x != x:
+                x = old
+                limited = True
+            else:
+                x = low if x < low else high
+        reach = limit * dt
+        slack = reach * (1.0 + 1e-6) + 1e-12
+        if x - old > slack:
+            x, limited = old + reach, True
+        elif old - x > slack:
+            x, limited = old - reach, True
+        buf[scal + k] = x
+    # the velocity limits (Follower._limit_velocity)
+    for arm in range(a):
+        v = vel + 6 * arm
+        speed = math.sqrt(buf[v] * buf[v] + buf[v + 1] * buf[v + 1] + buf[v + 2] * buf[v + 2])
+        spin = math.sqrt(buf[v + 3] * buf[v + 3] + buf[v + 4] * buf[v + 4] + buf[v + 5] * buf[v + 5])
+        if v_max > 0.0 and speed > v_max:
+            f = v_max / speed
+            for m in range(3):
+                buf[v + m] *= f
+        if w_max > 0.0 and spin > w_max:
+            f = w_max / spin
+            for m in range(3, 6):
+                buf[v + m] *= f
+    return rate, nu, converging, 1 if limited else 0, False
+
+
+def _rate_limit_loops(lin, ang, load, v_max, w_max):
+    """:meth:`Follower._rate_limit`: the highest rate within the limits (``inf``: none); the compiled tick's too."""
+    # as min(limit, x), Python's builtin, does it, and with no call: this runs as Python too (the methods')
+    limit = math.inf
+    if v_max > 0.0 and lin > 0.0:
+        limit = v_max / lin
+    if w_max > 0.0 and ang > 0.0:
+        x = w_max / ang
+        if x < limit:
+            limit = x
+    if load > 0.0:
+        x = 1.0 / load
+        if x < limit:
+            limit = x
+    return limit
+
+
+_rate_limit = _rate_limit_loops  # the methods' (Python floats)
+_python_min_kernel, _python_max_kernel = jit(_python_min), jit(_python_max)
+_rate_limit_kernel = jit(_rate_limit_loops)
+if _python_min_kernel is not None:
+    # the tick's source calls these names: bind them to the compiled versions before compiling it
+    _python_min, _python_max, _rate_limit_loops = _python_min_kernel, _python_max_kernel, _rate_limit_kernel  # noqa: F811
+_tick_kernel = jit(_tick_loops)
 
 
 def _real_array(values, name):
