@@ -1692,7 +1692,7 @@ class TempoRegression:
     """
 
     __slots__ = (
-        "size", "span", "standstill_rate", "resume", "_x", "_y", "_w", "_d", "_n", "_head", "_fit", "_moving",
+        "size", "span", "standstill_rate", "resume", "_x", "_y", "_w", "_d", "_rows", "_n", "_head", "_fit", "_moving",
         "_since", "_x0", "rate",
     )  # fmt: skip
 
@@ -1701,10 +1701,14 @@ class TempoRegression:
         self.span = float(span)
         self.standstill_rate = float(standstill_rate)
         self.resume = float(resume)
-        self._x = np.zeros(self.size)
-        self._y = np.zeros(self.size)
-        self._w = np.zeros(self.size)
-        self._d = np.zeros(self.size)
+        # the ring of measurements twice: as lists of Python floats, which an update reads (NumPy's scalar
+        # indexing and arithmetic cost several times as much: 10.6 us an update, 3 us now), and as arrays
+        # for the periodic recomputation of the sums (NumPy's own sums, as they always were)
+        self._x = [0.0] * self.size
+        self._y = [0.0] * self.size
+        self._w = [0.0] * self.size
+        self._d = [0.0] * self.size
+        self._rows = tuple(np.zeros(self.size) for _ in range(4))  # x, y, w, d
         self.reset(0.0)
 
     @property
@@ -1740,12 +1744,14 @@ class TempoRegression:
         """
         if self._x0 is None:
             self._x0 = wall
-        x, y, w = wall - self._x0, demo, 1.0 / variance
+        x, y, w = float(wall - self._x0), float(demo), 1.0 / float(variance)
         fit, moving = self._fit, self._moving
         if self._n == self.size:  # the oldest measurement leaves the fit
             self._drop_oldest()
         i = self._head
         self._x[i], self._y[i], self._w[i], self._d[i] = x, y, w, duration
+        rx, ry, rw, rd = self._rows
+        rx[i], ry[i], rw[i], rd[i] = x, y, w, duration
         for sums in (fit, moving):
             sums[0] += w
             sums[1] += w * x
@@ -1793,10 +1799,13 @@ class TempoRegression:
             keep = slice(lo, lo + n)
         else:  # the measurements wrap around the ring: both pieces, in storage order
             keep = np.r_[0 : lo + n - size, lo:size]
-        x, y, w, d = self._x[keep], self._y[keep], self._w[keep], self._d[keep]
+        x, y, w, d = (row[keep] for row in self._rows)
         k = n - int(self._moving[5])  # the motion since the standstill is the newest measurements
         self._fit[:] = _sums(x, y, w, d)  # in place: update holds the lists
-        self._moving[:] = _sums(x[k:], y[k:], w[k:], d[k:])
+        if k == 0:  # no standstill in the fit (the common case): the same sums
+            self._moving[:] = self._fit
+        else:
+            self._moving[:] = _sums(x[k:], y[k:], w[k:], d[k:])
         self._since = 0
 
 
