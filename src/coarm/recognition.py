@@ -337,8 +337,10 @@ class HierarchicalSearch:
     def warm_up(self):
         """Compile the kernel (numba backend) by running one search on a demonstrated window."""
         if self.settings.search == "hierarchical" and self.backend == "numba":
+            # a writable copy, as the online window is: numba compiles a read-only array (the model's
+            # are) as another type, whose machine code the control path would never use
             self.search(
-                self.database.sample_state[: self.window]
+                np.array(self.database.sample_state[: self.window])
                 if self.database.n_samples >= self.window
                 else np.repeat(self.database.sample_state[:1], self.window, axis=0)
             )
