@@ -285,6 +285,20 @@ def test_blend_weights_are_a_smooth_distribution(pegs, peg_model):
     assert np.mean(weights[ex.t > 4.0, ex.demo[0]] > 0.9) > 0.95
 
 
+def test_a_blend_run_reports_the_heaviest_demonstration_tick_by_tick(pegs, peg_model):
+    """The demo column of a blend's run (and of coarm follow) is its heaviest DMP's, as step reports it.
+
+    It had been the first demonstration on every tick: the run read the DMP it started with.
+    """
+    ex = standard_executions(pegs, rate=125.0)["intent-change"]
+    follower = peg_model.follower(generalization="blend")
+    run = follower.run(ex.t, ex.states)
+    f = peg_model.follower(generalization="blend")
+    stepped = np.array([f.step(t, state).demo for t, state in zip(ex.t, ex.states)])
+    assert np.array_equal(run.demo, stepped)
+    assert run.demo[-1] == ex.demo[-1] != run.demo[0]  # the operator switched: so does the blend's lead
+
+
 def test_blend_holds_still_when_the_leader_leaves_the_demonstrations(pegs, peg_model):
     ex = standard_executions(pegs, rate=125.0)["steady"]
     states = ex.states.copy()

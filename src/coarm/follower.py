@@ -1153,53 +1153,47 @@ class Follower:
         t, states = self._stream_arrays(t, states)
         k = len(t)
         a, sc = self.n_followers, self.n_scalars
-        out = {
-            "poses": np.empty((k, a, POSE_SIZE)),
-            "scalars": np.empty((k, sc)),
-            "velocity": np.empty((k, a, 6)),
-            "demo": np.empty(k, np.int64),
-            "phase": np.empty(k),
-            "leader_phase": np.empty(k),
-            "nu": np.empty(k),
-            "rate": np.empty(k),
-            "status": np.empty(k, np.int8),
-            "recognized": np.empty(k, bool),
-            "distance": np.empty(k),
-            "node": np.empty(k, np.int64),
-            "leader_time": np.empty(k),
-            "recognized_demo": np.empty(k, np.int64),
-            "tick_seconds": np.empty(k),
-        }
         self.reset()
+        # the command's pose, velocity and scalars lead the buffer, in this order: one row copy a tick
+        width = 13 * a + sc
+        head = self._buffer[:width]
+        commands = np.empty((k, width))
         clock = time.perf_counter
         rec = self.recognizer.result
-        dmp = self.dmp
         replay = self.settings.synthesis == "dmp"
-        # the per-tick outputs as local names, and the times as Python floats: bookkeeping the
-        # controller's own tick should not pay for
-        (poses, scalars, velocity, demo, phase, leader_phase, nu, rate, status, recognized, distance, node,
-         leader_time, recognized_demo, tick_seconds) = out.values()  # fmt: skip
+        # the per-tick numbers into lists, and the times as Python floats: bookkeeping the controller's own
+        # tick should not pay for (an item into a NumPy array costs several times an append)
+        names = ("demo", "phase", "leader_phase", "nu", "rate", "status", "recognized", "distance", "node",
+                 "leader_time", "recognized_demo", "tick_seconds")  # fmt: skip
+        lists = {name: [] for name in names}
+        (demo, phase, leader_phase, nu, rate, status, recognized, distance, node, leader_time, recognized_demo,
+         tick_seconds) = (values.append for values in lists.values())  # fmt: skip
+        step = self.step_into
         times = t.tolist()
         for i in range(k):
             start = clock()
-            self.step_into(times[i], states[i])
-            tick_seconds[i] = clock() - start
-            poses[i] = self._pose
-            scalars[i] = self._scalars
-            velocity[i] = self._velocity
-            demo[i] = dmp.demo if replay else rec.demo
-            phase[i] = self._phase_out()
-            leader_phase[i] = self._leader_phase
-            nu[i] = self._nu
-            rate[i] = self._rate
-            status[i] = self._status
-            recognized[i] = rec.updated
-            distance[i] = rec.distance if rec.status != WAITING else np.nan
-            node[i] = rec.sequence[-1]
-            leader_time[i] = rec.time
-            recognized_demo[i] = rec.demo
+            step(times[i], states[i])
+            tick_seconds(clock() - start)
+            commands[i] = head
+            # the follower's own DMP (a blend follower's changes with its heaviest demonstration)
+            demo(self.dmp.demo if replay else rec.demo)
+            phase(self._phase_out())
+            leader_phase(self._leader_phase)
+            nu(self._nu)
+            rate(self._rate)
+            status(self._status)
+            recognized(rec.updated)
+            distance(rec.distance if rec.status != WAITING else math.nan)
+            node(rec.sequence[-1])
+            leader_time(rec.time)
+            recognized_demo(rec.demo)
             if progress is not None and (i + 1) % 5000 == 0:
                 progress(i + 1, k)
+        types = {"demo": np.int64, "status": np.int8, "recognized": bool, "node": np.int64, "recognized_demo": np.int64}
+        out = {name: np.array(values, dtype=types.get(name, float)) for name, values in lists.items()}
+        out["poses"] = np.ascontiguousarray(commands[:, : 7 * a]).reshape(k, a, POSE_SIZE)
+        out["velocity"] = np.ascontiguousarray(commands[:, 7 * a : 13 * a]).reshape(k, a, 6)
+        out["scalars"] = np.ascontiguousarray(commands[:, 13 * a :])
         return FollowRun(
             t=t,
             backward_ticks=self.backward_ticks,
