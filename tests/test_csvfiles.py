@@ -1,5 +1,7 @@
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from coarm import ArmTrajectory, Demonstration, DemonstrationSet, InputError, Task
 from coarm.io import read_demonstrations, read_leader_stream, write_demonstrations, write_leader_stream_csv
@@ -150,3 +152,30 @@ def test_a_norm_written_at_the_tolerance_is_accepted(tmp_path):
     path.write_text("\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n")
     with pytest.raises(InputError, match="norm"):
         read_demonstrations(path)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.text(alphabet="0123456789.e-,\n ab\t\"\r", max_size=200))
+def test_the_plain_split_reads_what_the_csv_module_reads(text):
+    # coarm splits a file without quotes, carriage returns, NULs or spaces after commas itself
+    # (faster); wherever it does, its records and their lines must be the csv module's
+    from coarm.io.csvfiles import _physical_rows, _plain
+
+    assume(_plain(text))
+    assert list(_physical_rows(text, plain=True)) == list(_physical_rows(text, plain=False))
+
+
+def test_a_quoted_or_spaced_file_is_read_by_the_csv_module(tmp_path):
+    # the cases the plain split would read differently go to the csv module: the same numbers either way
+    plain = "t,leader.x,leader.y,leader.z,leader.qw,leader.qx,leader.qy,leader.qz\n0,1,2,3,1,0,0,0\n0.1,1,2,3,1,0,0,0\n"
+    spaced = plain.replace(",", ", ")
+    quoted = plain.replace("leader.x", '"leader.x"')
+    crlf = plain.replace("\n", "\r\n")
+    read = {}
+    for name, text in (("plain", plain), ("spaced", spaced), ("quoted", quoted), ("crlf", crlf)):
+        (tmp_path / f"{name}.csv").write_text(text, newline="")
+        read[name] = read_leader_stream(tmp_path / f"{name}.csv")
+    for name in ("spaced", "quoted", "crlf"):
+        assert np.array_equal(read[name].t, read["plain"].t)
+        assert np.array_equal(read[name].states, read["plain"].states)
+        assert np.array_equal(read[name].lines, read["plain"].lines)
