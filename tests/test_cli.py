@@ -176,6 +176,47 @@ def test_follow_skips_numbas_blas_probe_only_in_its_own_process(files, tmp_path)
     assert found["main"] == ["0", "True", "True"]
 
 
+@pytest.mark.parametrize("collecting", [True, False])
+@pytest.mark.parametrize("what", ["follow", "missing input", "inspect"])
+def test_the_command_collects_garbage_once_started_and_leaves_the_collector_as_it_was(
+    files, tmp_path, monkeypatch, capsys, collecting, what
+):
+    # console() holds Python's collector off through the start-up (numba's registries: some 140 000 objects
+    # for nothing to collect) and turns it on, with those frozen, before the work: follow's ticks run with
+    # it on; after the command, or its error, the caller's collector is as it was
+    import gc
+
+    from coarm import cli
+    from coarm.follower import Follower
+
+    _, model, leader = files
+    seen = []
+    original_run = Follower.run
+
+    def run(self, *args, **kwargs):
+        seen.append((gc.isenabled(), gc.get_freeze_count() > 0))
+        return original_run(self, *args, **kwargs)
+
+    monkeypatch.setattr(Follower, "run", run)
+    stream = leader if what != "missing input" else tmp_path / "missing.csv"
+    argv = (
+        ["follow", str(model), str(stream), "-o", str(tmp_path / "out.csv")]
+        if what != "inspect"
+        else ["inspect", str(model)]
+    )
+    monkeypatch.setattr(sys, "argv", ["coarm", *argv])
+    (gc.enable if collecting else gc.disable)()
+    try:
+        status = cli.console()
+        after = (gc.isenabled(), gc.get_freeze_count())
+    finally:
+        gc.enable()
+    capsys.readouterr()
+    assert status == (1 if what == "missing input" else 0)
+    assert after == (collecting, 0)
+    assert seen == ([(collecting, collecting)] if what == "follow" else [])
+
+
 def test_follow_says_when_numba_is_missing(files, tmp_path, capsys, monkeypatch):
     # the NumPy fallback ran silently: a user timing their loop on it would blame the method
     from coarm import compiled

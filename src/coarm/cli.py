@@ -8,6 +8,7 @@ Every command is a thin layer over the library: parse, call, report. A
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import re
 import sys
@@ -269,6 +270,7 @@ def _follow_run(args):
     # the time of a short stream
     with without_blas_probe() if getattr(args, "own_process", False) else contextlib.nullcontext():
         follower = model.follower(settings=settings.follower, recognition=settings.recognition)
+    _start_collecting(args)
     k = len(stream.t)
     start = time.perf_counter()
 
@@ -791,6 +793,8 @@ def main(argv=None, own_process=False):
         parser.print_help()
         return EXIT_USAGE
     run = COMMANDS[args.command][2]
+    if args.command != "follow":  # follow starts collecting once its follower is built
+        _start_collecting(args)
     try:
         status = int(run(args) or 0)
         sys.stdout.flush()  # a reader that went away shows here, not in Python's flush at exit
@@ -826,8 +830,45 @@ _MEMORY_HINTS = {
 
 
 def console():
-    """:func:`main` in a process of its own (the ``coarm`` command): returns the exit status."""
-    return main(own_process=True)
+    """:func:`main` in a process of its own (the ``coarm`` command): returns the exit status.
+
+    Python's cyclic garbage collector is off while the command starts up
+    (:func:`_start_collecting` turns it back on): importing numba and loading
+    its registries make some 140 000 objects that live as long as the process,
+    and the collector's full passes over them, as they accumulate, took about
+    0.07 s of a ``coarm follow`` start-up of 0.7 s on this machine, for no
+    garbage. They are frozen (:func:`gc.freeze`) once started, so that later
+    collections skip them. On return the collector is as it was.
+    """
+    global _COLLECTOR
+    _COLLECTOR = "paused" if gc.isenabled() else None  # a collector the caller turned off stays off
+    gc.disable()
+    try:
+        return main(own_process=True)
+    finally:
+        if _COLLECTOR == "frozen":
+            gc.unfreeze()
+        if _COLLECTOR is not None:
+            gc.enable()
+        _COLLECTOR = None
+
+
+#: What :func:`console` did to the collector: ``"paused"`` during the start-up, ``"frozen"`` after it.
+_COLLECTOR = None
+
+
+def _start_collecting(args):
+    """In the command's own process (:func:`console`), the end of its start-up: freeze what lives, collect again.
+
+    Called before the work that makes garbage: at once for most commands,
+    after the follower is built for ``coarm follow``. Elsewhere (a program
+    calling :func:`main`) the collector is left alone.
+    """
+    global _COLLECTOR
+    if getattr(args, "own_process", False) and _COLLECTOR == "paused":
+        _COLLECTOR = "frozen"
+        gc.freeze()
+        gc.enable()
 
 
 def run_console():
