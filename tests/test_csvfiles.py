@@ -155,9 +155,9 @@ def test_a_norm_written_at_the_tolerance_is_accepted(tmp_path):
 
 
 @settings(max_examples=400, deadline=None)
-@given(st.text(alphabet="0123456789.e-,\n ab\t\"\r", max_size=200))
+@given(st.text(alphabet='0123456789.e-,\n ab\t"\r', max_size=200))
 def test_the_plain_split_reads_what_the_csv_module_reads(text):
-    # coarm splits a file without quotes, carriage returns, NULs or spaces after commas itself
+    # coarm splits a file without quotes, carriage returns, NULs or cells starting with a space itself
     # (faster); wherever it does, its records and their lines must be the csv module's
     from coarm.io.csvfiles import _physical_rows, _plain
 

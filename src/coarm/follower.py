@@ -349,7 +349,8 @@ class Follower:
         self._d = dm.n_linear
         # the command's state in one flat buffer (layout: _buffer_layout), which the compiled tick
         # writes in place; the arrays the methods use (_pose, _velocity, _offset, ...) are views of it
-        self._buffer = np.zeros(_buffer_layout(self.n_followers, self.n_scalars)["size"])
+        layout = _buffer_layout(self.n_followers, self.n_scalars)
+        self._buffer = np.zeros(layout["size"])
         self._bind_views()
         self._nan_state = np.full(model.database.sample_state.shape[1], np.nan)
         #: The shape every leader state must have: ``(7 L,)``.
@@ -380,7 +381,7 @@ class Follower:
         # the compiled tick (numba): the rate, the DMP step and the command in one call; the methods it
         # stands for (_advance, _read_out) remain the reference, and the path of the NumPy backend
         self._fused = _tick_kernel is not None and self.dmp.backend == "numba" and s.synthesis == "dmp"
-        self._buffer_starts = np.array(list(_buffer_layout(self.n_followers, self.n_scalars).values()), np.int64)
+        self._buffer_starts = np.array([layout[name] for name in _BUFFER_PARTS], np.int64)  # by _B_* index
         self._tick_parameters = np.array([
             s.rate_slew, s.max_linear_acceleration, float(s.speed_adaptation), s.max_linear_velocity,
             s.max_angular_velocity, s.convergence_time,
@@ -388,7 +389,7 @@ class Follower:
         guard = zip(self._scalar_guard, self._scalar_inverse)
         table = [[low, high, limit, inverse] for (low, high, limit), inverse in guard]
         self._scalar_table = np.array(table).reshape(-1, 4)
-        self._warm_up_switch()
+        self._warm_up()
         self._target_a = np.zeros((self.n_followers, 3))
         self._target_b = np.zeros((self.n_followers, 3))
         self.reset()
@@ -1092,9 +1093,9 @@ class Follower:
             Recognizer(self.recognizer.database, self.recognizer.period, self.recognizer.settings)
         if self.dmp.backend == "numba":
             self.dmp.warm_up()
-        self._warm_up_switch()
+        self._warm_up()
 
-    def _warm_up_switch(self):
+    def _warm_up(self):
         """Compile the switch's nearest-sample search and the tick now (numba), not on the first ticks."""
         if self._fused:
             # on scratch copies of the buffers, with the argument types of the tick (a bool, Python numbers)
@@ -1232,6 +1233,14 @@ class Follower:
         return t, states
 
 
+#: The parts of a follower's command buffer (``Follower._buffer``), in order; the compiled tick finds
+#: each one's start at its ``_B_*`` index.
+_BUFFER_PARTS = ("pose", "velocity", "scalars", "command", "offset_position", "offset_velocity", "offset_rotation",
+                 "offset_spin", "offset_scalars", "offset_scalar_rates", "last_step", "scalar_targets")  # fmt: skip
+(_B_POSE, _B_VELOCITY, _B_SCALARS, _B_COMMAND, _B_OFFSET_POSITION, _B_OFFSET_VELOCITY, _B_OFFSET_ROTATION,
+ _B_OFFSET_SPIN, _B_OFFSET_SCALARS, _B_OFFSET_SCALAR_RATES, _B_LAST_STEP, _B_SCALAR_TARGETS) = range(12)  # fmt: skip
+
+
 def _buffer_layout(n_arms, n_scalars):
     """Start of each part of a follower's command buffer (``Follower._buffer``), and its ``size``.
 
@@ -1243,11 +1252,9 @@ def _buffer_layout(n_arms, n_scalars):
     them for the guard's interpolation).
     """
     a, sc = n_arms, n_scalars
-    parts = (("pose", 7 * a), ("velocity", 6 * a), ("scalars", sc), ("command", 7 * a), ("offset_position", 3 * a),
-             ("offset_velocity", 3 * a), ("offset_rotation", 3 * a), ("offset_spin", 3 * a), ("offset_scalars", sc),
-             ("offset_scalar_rates", sc), ("last_step", 4), ("scalar_targets", sc))  # fmt: skip
+    sizes = (7 * a, 6 * a, sc, 7 * a, 3 * a, 3 * a, 3 * a, 3 * a, sc, sc, 4, sc)
     out, start = {}, 0
-    for name, size in parts:
+    for name, size in zip(_BUFFER_PARTS, sizes, strict=True):
         out[name] = start
         start += size
     out["size"] = start
@@ -1286,7 +1293,7 @@ def _tick_loops(buf, lay, a, sc, dt, target, leader_rate, leader_phase, rate, co
     Parameters
     ----------
     buf : ndarray, shape (n,)
-        The follower's command buffer (``lay``: its parts' starts, :func:`_buffer_layout`'s order).
+        The follower's command buffer (``lay``: its parts' starts, by their ``_B_*`` index).
     a, sc : int
         Follower arms and scalar channels.
     dt, target, leader_rate, leader_phase, rate : float
@@ -1346,7 +1353,7 @@ def _tick_loops(buf, lay, a, sc, dt, target, leader_rate, leader_phase, rate, co
     else:
         rate = target
     rate = _python_min(rate, _rate_limit_loops(lin, ang, load, v_max, w_max))
-    last = lay[10]
+    last = lay[_B_LAST_STEP]
     d_lin, d_ang, d_load = lin - buf[last], ang - buf[last + 1], load - buf[last + 3]
     if buf[last + 2] > 1e-9:
         grow = rate * dt / buf[last + 2]
@@ -1363,7 +1370,7 @@ def _tick_loops(buf, lay, a, sc, dt, target, leader_rate, leader_phase, rate, co
     _step_kernel(state, dt, 0.0 if nu >= NU_HALTED else 1.0 / nu, j, d, a, meta, basis_offset, weights, goals,
                  alpha_z, beta_z, crossfade, out)  # fmt: skip
     # the command (Follower._read_out)
-    pose, vel, scal, cmd = lay[0], lay[1], lay[2], lay[3]
+    pose, vel, scal, cmd = lay[_B_POSE], lay[_B_VELOCITY], lay[_B_SCALARS], lay[_B_COMMAND]
     target_start = 0  # the DMP's pose in its read-out, or the converged target in the buffer
     source = out
     if converging:
@@ -1372,7 +1379,9 @@ def _tick_loops(buf, lay, a, sc, dt, target, leader_rate, leader_phase, rate, co
         c = math.exp(-w * dt)
         wdt = w * dt
         size = 0.0
-        for e_part, v_part, n in ((4, 5, 3 * a), (6, 7, 3 * a), (8, 9, sc)):
+        parts = ((_B_OFFSET_POSITION, _B_OFFSET_VELOCITY, 3 * a), (_B_OFFSET_ROTATION, _B_OFFSET_SPIN, 3 * a),
+                 (_B_OFFSET_SCALARS, _B_OFFSET_SCALAR_RATES, sc))  # fmt: skip
+        for e_part, v_part, n in parts:
             e0, v0 = lay[e_part], lay[v_part]
             for i in range(n):
                 ei, vi = buf[e0 + i], buf[v0 + i]
@@ -1382,12 +1391,12 @@ def _tick_loops(buf, lay, a, sc, dt, target, leader_rate, leader_phase, rate, co
                 buf[e0 + i], buf[v0 + i] = ei, vi
                 size = _python_max(_python_max(size, abs(ei)), abs(vi) / w)
         if size < 1e-9:
-            for i in range(lay[4], lay[10]):
+            for i in range(lay[_B_OFFSET_POSITION], lay[_B_LAST_STEP]):  # every part of the offset
                 buf[i] = 0.0
             converging = False
         # the DMP pose plus the offset, exp(rotation / 2) * q_dmp (Follower._converged_target)
         for arm in range(a):
-            e, r = lay[4] + 3 * arm, lay[6] + 3 * arm
+            e, r = lay[_B_OFFSET_POSITION] + 3 * arm, lay[_B_OFFSET_ROTATION] + 3 * arm
             hx, hy, hz = 0.5 * buf[r], 0.5 * buf[r + 1], 0.5 * buf[r + 2]
             angle = math.sqrt(hx * hx + hy * hy + hz * hz)
             sinc = math.sin(angle) / angle if angle > 1e-6 else 1.0 - angle * angle / 6.0
@@ -1406,16 +1415,16 @@ def _tick_loops(buf, lay, a, sc, dt, target, leader_rate, leader_phase, rate, co
         source = buf
     for i in range(6 * a):
         buf[vel + i] = out[7 * a + i]
-    targets = lay[11]
+    targets = lay[_B_SCALAR_TARGETS]
     for k in range(sc):
         buf[targets + k] = state[3 * a + k]
     if converging:
         for arm in range(a):
             for m in range(3):
-                buf[vel + 6 * arm + m] += buf[lay[5] + 3 * arm + m]
-                buf[vel + 6 * arm + 3 + m] += buf[lay[7] + 3 * arm + m]
+                buf[vel + 6 * arm + m] += buf[lay[_B_OFFSET_VELOCITY] + 3 * arm + m]
+                buf[vel + 6 * arm + 3 + m] += buf[lay[_B_OFFSET_SPIN] + 3 * arm + m]
         for k in range(sc):
-            buf[targets + k] = buf[targets + k] + buf[lay[8] + k]
+            buf[targets + k] = buf[targets + k] + buf[lay[_B_OFFSET_SCALARS] + k]
     # the guard (Follower._guard): every arm within the velocity limits, or the Python guard interpolates
     for arm in range(a):
         p, q = target_start + 7 * arm, pose + 7 * arm
