@@ -112,6 +112,14 @@ def test_follower_refuses_other_fit_settings(model):
         model.follower(spread_threshold=0.01)
 
 
+def test_follower_says_its_step_comes_from_the_time_stamps(model):
+    # DESIGN §6 sketches model.follower(dt=0.002): the answer says where the step comes from instead
+    with pytest.raises(SettingsError, match="no dt setting.*time stamps"):
+        model.follower(dt=0.002)
+    with pytest.raises(SettingsError, match="unknown setting 'dtt'"):
+        model.follower(dtt=0.002)
+
+
 def test_follower_changes_apply_on_top_of_given_settings(model):
     f = model.follower(settings=FollowerSettings(), feedforward=False)
     assert f.settings.feedforward is False

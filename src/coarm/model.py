@@ -263,6 +263,12 @@ class Model:
         SettingsError
             An unknown setting, a value out of range, or a change to a setting fixed at fit time.
         """
+        if "dt" in changes:
+            # DESIGN §6 sketches model.follower(dt=0.002): the step comes from the stream's time stamps instead
+            raise SettingsError(
+                "follower: there is no dt setting: every tick's step is the difference of the time stamps"
+                " passed to step(t, leader_state), at whatever rate the loop runs"
+            )
         base = self.settings
         if isinstance(settings, Settings):
             for section in ("database", "dmp"):
