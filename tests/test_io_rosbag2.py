@@ -1,4 +1,5 @@
 import os
+import shutil
 import sys
 
 import numpy as np
@@ -241,6 +242,115 @@ def test_single_storage_file_is_a_bag(tmp_path):
     single = tmp_path / "b" / "b.mcap"
     assert detect_format(single) == "rosbag2"
     assert read_demonstrations(single).labels == ["b"]
+
+
+# -- ROS 1 bags: read as rosbag2 bags are ------------------------------------------------------
+
+TS1 = get_typestore(Stores.ROS1_NOETIC)
+
+
+def _to_ros1(msg):
+    """A ROS 2 message object as its ROS 1 Noetic twin (a header gains ``seq`` 0)."""
+    cls = TS1.types[msg.__msgtype__]
+    fields = {}
+    for name in cls.__dataclass_fields__:
+        if name == "__msgtype__":
+            continue
+        value = getattr(msg, name) if hasattr(msg, name) else 0  # only a ROS 1 header's seq is missing
+        fields[name] = _to_ros1(value) if hasattr(value, "__msgtype__") else value
+    return cls(**fields)
+
+
+def _ros1_twin(bag2, path):
+    """Every message of a rosbag2 bag, in the same order and at the same receive times, in a ROS 1 bag."""
+    from rosbags.rosbag1 import Writer as Writer1
+    from rosbags.rosbag2 import Reader
+
+    with Reader(bag2) as r, Writer1(path) as w:
+        conns = {c.topic: w.add_connection(c.topic, c.msgtype, typestore=TS1) for c in r.connections}
+        for conn, ns, data in r.messages():
+            msg = _to_ros1(TS.deserialize_cdr(data, conn.msgtype))
+            w.write(conns[conn.topic], ns, TS1.serialize_ros1(msg, conn.msgtype))
+    return path
+
+
+def test_a_ros1_bag_reads_as_its_rosbag2_twin(tmp_path):
+    rng = np.random.default_rng(8)
+    demos = []
+    for j in range(2):
+        n = 30 + 7 * j
+        t = np.cumsum(rng.uniform(0.005, 0.02, n))
+        arms = {
+            "leader": ArmTrajectory(_random_poses(n, 40 + j)),
+            "follower": ArmTrajectory(_random_poses(n, 50 + j), {"grasper": rng.uniform(0, 1, n)}),
+        }
+        demos.append(Demonstration(f"trial-{j}", t, arms))
+    original = DemonstrationSet(demos, Task())
+    write_demonstrations_rosbag2(tmp_path / "ros2", original)
+    (tmp_path / "ros1").mkdir()
+    for label in original.labels:
+        _ros1_twin(tmp_path / "ros2" / label, tmp_path / "ros1" / f"{label}.bag")
+    single = tmp_path / "ros1" / "trial-0.bag"
+    assert detect_format(tmp_path / "ros1") == detect_format(single) == "rosbag2"
+    ros2, ros1 = read_demonstrations(tmp_path / "ros2"), read_demonstrations(tmp_path / "ros1")
+    assert ros1.labels == ros2.labels == original.labels
+    for a, b in zip(ros2, ros1):
+        assert np.array_equal(a.t, b.t)
+        for arm in ("leader", "follower"):
+            assert np.array_equal(a.arms[arm].pose, b.arms[arm].pose)
+        assert np.array_equal(a.arms["follower"].scalars["grasper"], b.arms["follower"].scalars["grasper"])
+    assert read_demonstrations(single).labels == ["trial-0"]
+    # a folder may hold both kinds
+    (tmp_path / "mixed").mkdir()
+    shutil.copytree(tmp_path / "ros2" / "trial-0", tmp_path / "mixed" / "trial-0")
+    shutil.copy(tmp_path / "ros1" / "trial-1.bag", tmp_path / "mixed")
+    mixed = read_demonstrations(tmp_path / "mixed")
+    assert mixed.labels == original.labels
+    assert all(np.array_equal(x.arms["leader"].pose, y.arms["leader"].pose) for x, y in zip(mixed, ros2))
+    # the receive time too (a publisher that leaves header.stamp unset)
+    a, b = read_rosbag2(tmp_path / "ros2", stamps="receive"), read_rosbag2(tmp_path / "ros1", stamps="receive")
+    assert all(np.array_equal(x.t, y.t) for x, y in zip(a, b))
+
+
+def test_follow_reads_a_ros1_leader_bag_as_its_rosbag2_twin(tmp_path, capsys):
+    from coarm import cli
+    from coarm.model import fit
+    from test_bad_input import synthetic_set
+
+    model = tmp_path / "m.npz"
+    fit(synthetic_set((40, 44))).save(model)
+    ns = ORIGIN + np.arange(60) * 8_000_000  # 125 Hz
+    msgs = [(int(s), _pose_msg(int(s), p)) for s, p in zip(ns, _random_poses(60, 9))]
+    bag2 = _raw_bag(tmp_path / "in", {"/leader/pose": ("geometry_msgs/msg/PoseStamped", msgs)})
+    bag1 = _ros1_twin(bag2, tmp_path / "in.bag")
+    outputs = []
+    for src in (bag2, bag1):
+        out = tmp_path / f"{src.name}.csv"
+        capsys.readouterr()
+        assert cli.main(["follow", str(model), str(src), "-o", str(out)]) == 0, capsys.readouterr().err
+        outputs.append(out.read_bytes())
+    assert outputs[0] == outputs[1] and len(outputs[0].splitlines()) == 61
+    # coarm writes rosbag2: an output named .bag is refused before the run, leaving nothing behind
+    capsys.readouterr()
+    assert cli.main(["follow", str(model), str(bag1), "-o", str(tmp_path / "out.bag")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "ROS 1 .bag files are read, not written" in err[0], err
+    assert not (tmp_path / "out.bag").exists()
+
+
+def test_a_file_named_bag_that_is_not_one_is_one_clear_error(tmp_path, capsys):
+    from coarm import cli
+
+    broken = tmp_path / "broken.bag"
+    broken.write_bytes(b"#ROSBAG V2.0\nnot really a bag")
+    with pytest.raises(InputError, match="cannot open as a ROS 1 bag") as caught:
+        read_demonstrations(broken)
+    assert str(broken) in str(caught.value)
+    capsys.readouterr()
+    assert cli.main(["fit", str(broken), "-o", str(tmp_path / "m.npz")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot open as a ROS 1 bag" in err[0], err
+    assert not (tmp_path / "m.npz").exists()
 
 
 # -- resampling -----------------------------------------------------------------------------
@@ -523,7 +633,7 @@ def test_topics_found_by_name_must_be_unambiguous(tmp_path):
 
 
 def test_paths_that_are_not_bags(tmp_path):
-    with pytest.raises(InputError, match="holds no rosbag2 bag"):
+    with pytest.raises(InputError, match="holds no bag"):
         read_rosbag2(tmp_path)
     with pytest.raises(InputError, match="no such file or folder"):
         read_rosbag2(tmp_path / "missing")

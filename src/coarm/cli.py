@@ -123,8 +123,8 @@ def _say(command, text):
 def _fit_args(p):
     from .io import READERS
 
-    p.add_argument("demos", help="demonstrations: a CSV file, a rosbag2 bag (or folder of bags), a JIGSAWS task "
-                   "folder or trial file, or the peeling .mat file")  # fmt: skip
+    p.add_argument("demos", help="demonstrations: a CSV file, a rosbag2 bag or ROS 1 .bag (or a folder of bags), a "
+                   "JIGSAWS task folder or trial file, or the peeling .mat file")  # fmt: skip
     p.add_argument("-o", "--output", required=True, help="model file to write (.npz)")
     p.add_argument("--format", default="auto", choices=["auto", *sorted(READERS)],
                    help="input format (default: from the path)")  # fmt: skip
@@ -200,10 +200,12 @@ COMMANDS["fit"] = ("learn a model from demonstrations", _fit_args, _fit_run)
 
 def _follow_args(p):
     p.add_argument("model", help="model file from coarm fit")
-    p.add_argument("leader", help="leader stream: a CSV with t and every leader arm's pose columns, or a rosbag2 bag")
+    p.add_argument("leader", help="leader stream: a CSV with t and every leader arm's pose columns, a rosbag2 bag, "
+                   "or a ROS 1 .bag")  # fmt: skip
     p.add_argument("-o", "--output", required=True,
                    help="follower commands: a .csv file, or a rosbag2 bag folder for any other name")  # fmt: skip
-    p.add_argument("--format", default="auto", choices=["auto", "csv", "rosbag2"], help="leader stream format")
+    p.add_argument("--format", default="auto", choices=["auto", "csv", "rosbag2"],
+                   help="leader stream format (rosbag2 reads ROS 1 .bag files too)")  # fmt: skip
     p.add_argument("--topics", help="rosbag2: ARM=/topic,... for the leader arms in and the follower arms out")
     p.add_argument("--stamps", choices=["header", "receive"],
                    help="rosbag2 stream: message time: header.stamp (default) or its receive time")  # fmt: skip

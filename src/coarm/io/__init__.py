@@ -82,7 +82,7 @@ _FOLDER_PROBES = [
 ]
 # (format, file name endings), tried in order on a file; anything else is CSV
 _SUFFIXES = [
-    ("rosbag2", (".db3", ".mcap")),
+    ("rosbag2", (".db3", ".mcap", ".bag")),  # a .bag is a ROS 1 bag, which the rosbag2 reader reads too
     ("jigsaws", (".txt", ".txt.gz")),
     ("peeling", (".mat",)),
 ]

@@ -1,7 +1,9 @@
-"""ROS 2 bags (rosbag2, sqlite3 or mcap storage) in and out, through the ``rosbags`` library.
+"""ROS 2 bags (rosbag2, sqlite3 or mcap storage) in and out, ROS 1 bags (``.bag``) in, through ``rosbags``.
 
 ``rosbags`` is an optional dependency (``pip install 'coarm[ros]'``), imported
-only when a bag is read or written.
+only when a bag is read or written. A ROS 1 bag (one ``.bag`` file, as ``rosbag
+record`` writes it, e.g. a dVRK recording) reads as a rosbag2 bag does, with the
+same topics, message types, stamps and resampling; what coarm writes is rosbag2.
 
 Topics. Every arm is mapped to one pose topic and every scalar channel to one
 scalar topic, e.g. ``leader=/psm2/pose, follower=/psm1/pose,
@@ -84,7 +86,9 @@ DIAGNOSTIC_TOPICS = {
     "nu": "/coarm/nu",
 }
 
-_BAG_FILES = (".db3", ".mcap")
+_BAG_FILES = (".db3", ".mcap", ".bag")
+#: A ROS 1 bag is one file with this ending.
+_ROS1_SUFFIX = ".bag"
 _NS = 1_000_000_000
 _TOPIC = re.compile(r"^/?[A-Za-z0-9_~{}][A-Za-z0-9_/~{}]*$")
 _ROS = {}
@@ -94,14 +98,17 @@ def _ros():
     """The parts of ``rosbags`` coarm uses, imported on first use."""
     if not _ROS:
         try:
+            from rosbags.rosbag1 import Reader as Reader1
             from rosbags.rosbag2 import Reader, StoragePlugin, Writer
             from rosbags.typesys import Stores, get_typestore
         except ImportError:
             raise CoarmError("reading and writing rosbag2 bags needs rosbags: pip install 'coarm[ros]'") from None
-        # these message definitions are the same in every ROS 2 distribution
+        # the message definitions coarm reads (poses, joint states, Float64) are the same in every ROS 2
+        # distribution, and in ROS 1 Noetic but for the header's seq (and ROS 1's own serialization)
         _ROS.update(
-            Reader=Reader, Writer=Writer, StoragePlugin=StoragePlugin, typestore=get_typestore(Stores.ROS2_HUMBLE)
-        )
+            Reader=Reader, Writer=Writer, StoragePlugin=StoragePlugin, typestore=get_typestore(Stores.ROS2_HUMBLE),
+            Reader1=Reader1, typestore1=get_typestore(Stores.ROS1_NOETIC),
+        )  # fmt: skip
     return _ROS
 
 
@@ -244,11 +251,15 @@ def _is_bag_file(path):
     return os.path.isfile(path) and path.lower().endswith(_BAG_FILES)
 
 
+def _is_ros1(path):
+    return os.path.isfile(path) and path.lower().endswith(_ROS1_SUFFIX)
+
+
 def looks_like_rosbag2(path):
     """Whether a folder is a bag or a folder of bags (the format detector's probe).
 
-    True for a folder holding ``metadata.yaml`` or a ``.db3`` / ``.mcap``
-    file, or holding folders that hold ``metadata.yaml``.
+    True for a folder holding ``metadata.yaml`` or a ``.db3`` / ``.mcap`` /
+    ROS 1 ``.bag`` file, or holding folders that hold ``metadata.yaml``.
     """
     path = os.fspath(path)
     if _is_bag_dir(path):
@@ -267,7 +278,7 @@ def rosbag2_bags(path):
     ----------
     path : str or os.PathLike
         A bag (a folder with ``metadata.yaml``, or one ``.db3`` / ``.mcap``
-        file), or a folder of bags.
+        file, or a ROS 1 ``.bag`` file), or a folder of bags.
 
     Returns
     -------
@@ -281,7 +292,9 @@ def rosbag2_bags(path):
     if _is_bag_file(path):
         return [(os.path.splitext(os.path.basename(path))[0], path)]
     if not os.path.isdir(path):
-        raise InputError("is not a rosbag2 bag (a folder with metadata.yaml, or a .db3 or .mcap file)", file=path)
+        raise InputError(
+            "is not a bag (a rosbag2 folder with metadata.yaml, a .db3 or .mcap file, or a ROS 1 .bag file)", file=path
+        )
     if _is_bag_dir(path):
         return [(os.path.basename(os.path.normpath(path)), path)]
     bags = {}
@@ -293,7 +306,9 @@ def rosbag2_bags(path):
                 raise InputError(f"bag {label!r} is there twice, also as {os.path.basename(bags[label])}", file=child)
             bags[label] = child
     if not bags:
-        raise InputError("holds no rosbag2 bag (a folder with metadata.yaml, or a .db3 or .mcap file)", file=path)
+        raise InputError(
+            "holds no bag (a rosbag2 folder with metadata.yaml, a .db3 or .mcap file, or a ROS 1 .bag file)", file=path
+        )
     return list(bags.items())
 
 
@@ -303,13 +318,14 @@ def rosbag2_bags(path):
 @contextlib.contextmanager
 def _open_reader(path):
     ros = _ros()
+    ros1 = _is_ros1(path)
     try:
-        reader = ros["Reader"](path)
+        reader = ros["Reader1" if ros1 else "Reader"](path)
         reader.open()
     except CoarmError:
         raise
     except Exception as e:  # rosbags, sqlite3 and yaml each raise their own kinds
-        raise InputError(f"cannot open as a rosbag2 bag: {e}", file=path) from None
+        raise InputError(f"cannot open as a {'ROS 1' if ros1 else 'rosbag2'} bag: {e}", file=path) from None
     try:
         yield reader
     finally:
@@ -348,7 +364,9 @@ def _decode(path, reader, requests, stamps, unit_tolerance=UNIT_TOLERANCE, missi
     types, conns = _bag_topics(reader)
     if not conns:
         raise InputError("bag has no topics (it is empty)", file=path)
-    ts = _ros()["typestore"]
+    ros = _ros()
+    # a ROS 1 bag's messages are in ROS 1's serialization, a rosbag2 bag's in CDR
+    deserialize = ros["typestore1"].deserialize_ros1 if _is_ros1(path) else ros["typestore"].deserialize_cdr
     wanted = {}
     for r in requests:
         if r.topic not in types:
@@ -384,11 +402,13 @@ def _decode(path, reader, requests, stamps, unit_tolerance=UNIT_TOLERANCE, missi
         for r in reqs:
             key = topic if r.kind == "pose" else (topic, r.joint)
             if key not in out:
-                out[key] = _decode_topic(path, ts, r, msgtype, received, blobs, stamps, unit_tolerance, missing_ok)
+                out[key] = _decode_topic(
+                    path, deserialize, r, msgtype, received, blobs, stamps, unit_tolerance, missing_ok
+                )
     return out
 
 
-def _decode_topic(path, ts, request, msgtype, received, blobs, stamps, unit_tolerance=UNIT_TOLERANCE,
+def _decode_topic(path, deserialize, request, msgtype, received, blobs, stamps, unit_tolerance=UNIT_TOLERANCE,
                   missing_ok=False):  # fmt: skip
     topic = request.topic
     n = len(blobs)
@@ -401,7 +421,7 @@ def _decode_topic(path, ts, request, msgtype, received, blobs, stamps, unit_tole
         values = np.empty((n, 1))
     for i, blob in enumerate(blobs):
         try:
-            msg = ts.deserialize_cdr(blob, msgtype)
+            msg = deserialize(blob, msgtype)
         except Exception as e:
             raise InputError(
                 f"topic {topic}, message {i + 1}: cannot be decoded as {msgtype} ({e})", file=path
@@ -670,13 +690,13 @@ def read_rosbag2(
     min_samples=MIN_SAMPLES,
     unit_tolerance=UNIT_TOLERANCE,
 ):
-    """Read demonstrations from rosbag2 bags: one bag, one demonstration.
+    """Read demonstrations from rosbag2 (or ROS 1) bags: one bag, one demonstration.
 
     Parameters
     ----------
     path : str or os.PathLike
-        A bag (folder with ``metadata.yaml``, or a ``.db3`` / ``.mcap`` file)
-        or a folder of bags.
+        A bag (folder with ``metadata.yaml``, a ``.db3`` / ``.mcap`` file, or a
+        ROS 1 ``.bag`` file) or a folder of bags.
     task : Task, optional
         Leader and follower arms; default ``leader`` and ``follower``.
     topics : str or TopicMap or dict, optional
@@ -778,8 +798,8 @@ def _atomic_bag(path):
     path = os.path.abspath(os.fspath(path))
     if path.lower().endswith(_BAG_FILES):
         raise InputError(
-            "a rosbag2 bag is a folder: give a folder name without .db3/.mcap (the storage is sqlite3;"
-            " write_rosbag2(..., storage='mcap') in Python)",
+            "a rosbag2 bag is a folder: give a folder name without .db3/.mcap/.bag (the storage is sqlite3;"
+            " write_rosbag2(..., storage='mcap') in Python; ROS 1 .bag files are read, not written)",
             file=path,
         )
     parent = os.path.dirname(path)
