@@ -29,6 +29,7 @@ from coarm.follower import (
     HOLDING_UNKNOWN,
     NU_HALTED,
     FollowerCommand,
+    behind_slope,
     speed_factor,
 )
 from coarm.geometry import quaternion_angle, quaternion_conjugate, quaternion_log, quaternion_product
@@ -707,6 +708,36 @@ def test_speed_factor_has_the_papers_defaults():
     assert speed_factor(0.001) == pytest.approx(math.exp(1.0), rel=1e-12)
     assert np.array_equal(speed_factor(np.array([-0.05, 0.0, 0.001, 1.0])),
                           [speed_factor(-0.05), 1.0, speed_factor(0.001), math.inf])  # fmt: skip
+
+
+def test_behind_slope_keeps_the_papers_k_n_on_short_tasks_and_a_time_constant_on_long_ones():
+    # a small lag closes with time constant tau / ((1 - nu_min) K): K_n 40 gives 0.62 s on the 22 s peg
+    # transfer, 2.7 s on a 96 s recording; catch_up_time 0.75 s raises K past 27 s only
+    assert behind_slope(40.0, 0.1, 0.75, 22.6) == 40.0
+    assert behind_slope(40.0, 0.1, 0.75, 27.0) == 40.0
+    assert behind_slope(40.0, 0.1, 0.75, 96.0) == pytest.approx(96.0 / (0.9 * 0.75), rel=1e-15)
+    assert 96.0 / (0.9 * behind_slope(40.0, 0.1, 0.75, 96.0)) == pytest.approx(0.75, rel=1e-12)
+    assert behind_slope(40.0, 0.1, 0.0, 96.0) == 40.0  # the paper's law
+    assert behind_slope(40.0, 1.0, 0.75, 96.0) == 40.0  # nu_min 1: the law is flat, any slope
+
+
+def test_catch_up_time_closes_the_lag_sooner_where_k_n_alone_is_slow(peg):
+    # K_n 10 on the 22 s peg transfer is as slow, in seconds, as K_n 40 on an 88 s task (a small lag
+    # closes in 2.4 s): catch_up_time 0.75 s raises the slope to 22 / (0.9 * 0.75) = 33 for every demo
+    demos, model = peg
+    slow = model.follower(k_negative=10.0, catch_up_time=0.0)
+    quick = model.follower(k_negative=10.0)
+    assert slow._k_behind == [10.0] * len(demos)
+    assert quick._k_behind == [tau / (0.9 * 0.75) for tau in model.dmps.duration.tolist()]
+    assert model.follower(k_negative=10.0, generalization="blend")._k_behind == quick._k_behind
+    ex = standard_executions(demos, seed=0)["wander"]
+    valid = ex.t - ex.t[0] >= 0.5
+    lag = {}
+    for name, f in (("slow", slow), ("quick", quick)):
+        run = f.run(ex.t, ex.states)
+        lag[name] = np.mean(np.maximum(ex.phase - run.phase, 0.0)[valid])
+        assert np.max((run.phase - ex.phase)[valid]) < 0.005  # catching up sooner, not running ahead
+    assert lag["quick"] < 0.8 * lag["slow"], lag
 
 
 # --------------------------------------------------------------------------------------

@@ -34,7 +34,7 @@ from .geometry import quaternion_angle
 #: Follower variants scored by :func:`evaluate_suite`: name -> settings changes.
 VARIANTS = {
     "coarm": {},
-    "paper-speed-law": {"feedforward": False},
+    "paper-speed-law": {"feedforward": False, "catch_up_time": 0.0},
     "no-speed-adaptation": {"speed_adaptation": False},
     "pose-at-phase": {"synthesis": "pose-at-phase"},
 }

@@ -24,6 +24,12 @@ Beyond the paper (each a setting, each measured by ``coarm evaluate``):
   catch_up_floor)``: at ``Dd = 0`` exactly the operator's rate, behind up to
   ``1/nu_min`` times it, ahead it stops, and an operator who halts halts the
   follower exactly (the paper's law only slows it ever more).
+* **Catch-up in seconds.** The paper's ``K_n`` is per unit of phase, so the same
+  lag in seconds closes ``tau_j`` times more slowly on a long task: a small lag
+  ``Dd`` closes with time constant ``tau_j / ((1 - nu_min) K_n r_ref)``, 0.62 s on
+  the 22 s built-in task, 2.7 s on a 96 s surgical recording. ``K_n`` is raised per
+  demonstration to what gives ``catch_up_time`` (0.75 s at the operator's demo
+  speed; :func:`behind_slope`): a task of up to 27 s keeps the paper's 40.
 * **Smooth speed.** The rate is slew-limited (``rate_slew``) and the time
   scaling may not add more than ``max_linear_acceleration``; together with the
   DMPs' cross-fade on a switch this keeps acceleration bounded.
@@ -90,6 +96,11 @@ class FollowerSettings(SettingsBase):
                             low=1e-3, high=1.0, low_open=True)  # fmt: skip
     k_negative: float = setting(40.0, "K_n: slope of the speed law behind the leader", unit="1/phase", low=0.0)
     k_positive: float = setting(1000.0, "K_p: slope of the speed law ahead of the leader", unit="1/phase", low=0.0)
+    catch_up_time: float = setting(
+        0.75, "behind the leader, K_n is at least what closes a small lag with this time constant, whatever the "
+        "task's length (with K_n 40 and nu_min 0.1, tasks up to 27 s keep K_n; 0: K_n alone, the paper's law)",
+        unit="s", low=0.0,
+    )  # fmt: skip
     speed_adaptation: bool = setting(True, "adapt the follower's speed to the leader (off: demo speed, an ablation)")
     feedforward: bool = setting(True, "feed the operator's estimated rate forward (off: the paper's law alone)")
     catch_up_floor: float = setting(
@@ -191,6 +202,38 @@ def speed_factor(delta_delta, nu_min=0.1, k_negative=40.0, k_positive=1000.0):
         ahead = np.exp(k_positive * np.maximum(dd, 0.0))
     behind = np.exp(k_negative * np.minimum(dd, 0.0) + np.log1p(-min(nu_min, 1.0 - 1e-16))) + nu_min
     return np.where(dd > 0.0, ahead, behind)
+
+
+def behind_slope(k_negative, nu_min, catch_up_time, duration):
+    """The speed law's slope behind the leader for one demonstration: ``K_n``, or more on a long task.
+
+    Linearized about ``Delta delta = 0``, the law with feed-forward closes a lag
+    of ``Delta delta`` (phase) at ``d|Dd|/dt = r_ref (1 - nu_min) K |Dd| / tau``,
+    a time constant of ``tau / ((1 - nu_min) K r_ref)`` seconds: per unit of
+    phase, ``K_n`` alone leaves a long task's follower lagging for longer in
+    seconds. This is the slope that makes the time constant ``catch_up_time``
+    at ``r_ref = 1`` where ``K_n`` would be slower.
+
+    Parameters
+    ----------
+    k_negative : float
+        ``K_n``, 1/phase.
+    nu_min : float
+        Smallest speed factor, in (0, 1].
+    catch_up_time : float
+        Seconds; 0: ``K_n`` alone.
+    duration : float
+        The demonstration's duration ``tau_j``, seconds.
+
+    Returns
+    -------
+    float
+        ``max(K_n, tau_j / ((1 - nu_min) catch_up_time))``, 1/phase (``K_n``
+        where ``catch_up_time`` is 0 or ``nu_min`` is 1, the law then flat).
+    """
+    if catch_up_time <= 0.0 or nu_min >= 1.0:
+        return float(k_negative)
+    return max(float(k_negative), float(duration) / ((1.0 - nu_min) * catch_up_time))
 
 
 class FollowerCommand:
@@ -369,6 +412,8 @@ class Follower:
         # per channel (low, high, rate limit): one tuple a channel for the guard's loop
         self._scalar_guard = list(zip(low.tolist(), high.tolist(), rate_limits))
         self._durations = dm.duration.tolist()  # tau_j, seconds: Python floats for the per-tick arithmetic
+        #: The speed law's slope behind the leader, per demonstration (:func:`behind_slope`), 1/phase.
+        self._k_behind = [behind_slope(s.k_negative, s.nu_min, s.catch_up_time, tau) for tau in self._durations]
         self._follower_arc = follower_path_arc(dm)
         # per demonstration, its follower samples (times, positions (n, A, 3)): cheap target look-ups
         off = dm.sample_offset
@@ -676,7 +721,7 @@ class Follower:
         if not s.speed_adaptation:
             return 1.0
         dd = self.dmp.progress - self._leader_phase
-        gain = 1.0 / speed_factor(dd, s.nu_min, s.k_negative, s.k_positive)
+        gain = 1.0 / speed_factor(dd, s.nu_min, self._k_behind[self.dmp.demo], s.k_positive)
         if not s.feedforward:
             return gain
         ref = max(rec.rate, s.catch_up_floor)

@@ -480,7 +480,7 @@ class BlendFollower(Follower):
     Same interface as :class:`~coarm.follower.Follower` (``step``, ``step_into``,
     ``run``, ``reset``). Each blended demonstration ``j`` has its own DMP
     integrator, progress ``delta~_j`` and rate; the speed law of the paper
-    (``FollowerSettings`` ``nu_min``, ``k_negative``, ``k_positive``, with
+    (``FollowerSettings`` ``nu_min``, ``k_negative`` and ``catch_up_time``, ``k_positive``, with
     ``feedforward`` of the aligner's tempo ``r_j``) keeps ``delta~_j`` in step
     with the aligned phase ``t_j / tau_j``; the rates obey ``rate_slew`` and the
     velocity limits per demonstration. The command is the weighted mean (positions,
@@ -687,7 +687,7 @@ class BlendFollower(Follower):
                     target = 1.0
                 else:
                     dd = integ.progress - self.aligner.time[j] / self.durations[j]
-                    gain = 1.0 / speed_factor(dd, s.nu_min, s.k_negative, s.k_positive)
+                    gain = 1.0 / speed_factor(dd, s.nu_min, self._k_behind[j], s.k_positive)
                     if s.feedforward:
                         r = self.aligner.tempo[j]
                         target = max(r + max(r, s.catch_up_floor) * (gain - 1.0), 0.0)
