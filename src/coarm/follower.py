@@ -392,7 +392,7 @@ class Follower:
         self._d = dm.n_linear
         # the command's state in one flat buffer (layout: _buffer_layout), which the compiled tick
         # writes in place; the arrays the methods use (_pose, _velocity, _offset, ...) are views of it
-        layout = _buffer_layout(self.n_followers, self.n_scalars)
+        self._layout = layout = _buffer_layout(self.n_followers, self.n_scalars)
         self._buffer = np.zeros(layout["size"])
         self._bind_views()
         self._nan_state = np.full(model.database.sample_state.shape[1], np.nan)
@@ -1094,7 +1094,7 @@ class Follower:
     def _bind_views(self):
         """Make the views of the command buffer and the read-only ones handed out (at construction, after a copy)."""
         a, sc = self.n_followers, self.n_scalars
-        lay = _buffer_layout(a, sc)
+        lay = self._layout
         buf = self._buffer
 
         def part(name, shape):
@@ -1198,12 +1198,12 @@ class Follower:
 
         t, states = self._stream_arrays(t, states)
         k = len(t)
-        a, sc = self.n_followers, self.n_scalars
+        a = self.n_followers
         self.reset()
         # the command's pose, velocity and scalars lead the buffer, in this order: one row copy a tick
-        width = 13 * a + sc
-        head = self._buffer[:width]
-        commands = np.empty((k, width))
+        lay = self._layout
+        head = self._buffer[: lay["command"]]
+        commands = np.empty((k, len(head)))
         clock = time.perf_counter
         rec = self.recognizer.result
         replay = self.settings.synthesis == "dmp"
@@ -1237,9 +1237,10 @@ class Follower:
                 progress(i + 1, k)
         types = {"demo": np.int64, "status": np.int8, "recognized": bool, "node": np.int64, "recognized_demo": np.int64}
         out = {name: np.array(values, dtype=types.get(name, float)) for name, values in lists.items()}
-        out["poses"] = np.ascontiguousarray(commands[:, : 7 * a]).reshape(k, a, POSE_SIZE)
-        out["velocity"] = np.ascontiguousarray(commands[:, 7 * a : 13 * a]).reshape(k, a, 6)
-        out["scalars"] = np.ascontiguousarray(commands[:, 13 * a :])
+        pose, velocity, scalars = lay["pose"], lay["velocity"], lay["scalars"]
+        out["poses"] = np.ascontiguousarray(commands[:, pose:velocity]).reshape(k, a, POSE_SIZE)
+        out["velocity"] = np.ascontiguousarray(commands[:, velocity:scalars]).reshape(k, a, 6)
+        out["scalars"] = np.ascontiguousarray(commands[:, scalars:])
         return FollowRun(
             t=t,
             backward_ticks=self.backward_ticks,
