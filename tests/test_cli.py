@@ -176,6 +176,88 @@ def test_follow_skips_numbas_blas_probe_only_in_its_own_process(files, tmp_path)
     assert found["main"] == ["0", "True", "True"]
 
 
+_SETTLE_CHECK = """
+import os, sys
+import coarm
+from coarm import cli
+numpy_before = "numpy" in sys.modules
+cli._settle_process({argv!r})
+print(numpy_before, os.environ.get("OPENBLAS_NUM_THREADS", "unset"))
+"""
+
+
+@pytest.mark.parametrize(
+    "argv, preset, threads",
+    [(["follow", "m.npz", "l.csv", "-o", "o.csv"], None, "1"), (["--debug", "follow"], None, "1"),
+     (["follow", "m.npz"], "3", "3"), (["fit", "d.csv", "-o", "m.npz"], None, "unset")],
+)  # fmt: skip
+def test_follow_in_its_own_process_asks_for_one_blas_thread_before_numpy_loads(argv, preset, threads):
+    # `import coarm` loads no NumPy, so the command can still ask; a number the user set is kept, and the
+    # commands that fit (where BLAS may use threads) are left alone
+    path = os.pathsep.join([str(REPO / "src"), *filter(None, [os.environ.get("PYTHONPATH")])])
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    env["PYTHONPATH"] = path
+    if preset is not None:
+        env["OPENBLAS_NUM_THREADS"] = preset
+    code = _SETTLE_CHECK.format(argv=argv)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["False", threads]
+
+
+_ORDER_CHECK = """
+import sys
+from coarm import cli, SettingsError
+from coarm.io import readahead
+from coarm.model import Model
+forked = []
+class Recorded(readahead.ReadAhead):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        forked.append(self.forked)
+readahead.ReadAhead = Recorded
+if {broken_follower!r}:
+    def follower(self, *args, **kwargs):
+        raise SettingsError("the follower cannot be built")
+    Model.follower = follower
+status = cli.main({argv!r}, own_process=True)
+print(status, forked, file=sys.stderr)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the stream is read ahead only on Linux")
+@pytest.mark.parametrize("leader_ok", [True, False])
+@pytest.mark.parametrize("broken_follower", [False, True])
+def test_follow_reads_its_stream_ahead_and_says_the_first_problem_as_before(
+    files, tmp_path, leader_ok, broken_follower
+):
+    # in its own process (one thread) `coarm follow` reads the CSV in a child while it builds the follower:
+    # the same output as in-process, and a bad stream is still said before a follower that cannot be built
+    _, model, leader = files
+    if not leader_ok:
+        bad = tmp_path / "bad.csv"
+        bad.write_text(leader.read_text().replace("leader.qw", "leader.qq"))
+        leader = bad
+    out = tmp_path / "out.csv"
+    argv = ["follow", str(model), str(leader), "-o", str(out)]
+    path = os.pathsep.join([str(REPO / "src"), *filter(None, [os.environ.get("PYTHONPATH")])])
+    env = dict(os.environ, PYTHONPATH=path, OPENBLAS_NUM_THREADS="1")
+    code = _ORDER_CHECK.format(argv=argv, broken_follower=broken_follower)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 0 and lines[-1].endswith("[True]"), r.stderr  # the stream was read ahead
+    if not leader_ok:
+        assert lines[-1].startswith("1 ") and "missing column" in lines[0] and "leader.qw" in lines[0], r.stderr
+    elif broken_follower:
+        assert lines[-1].startswith("1 ") and "the follower cannot be built" in lines[0], r.stderr
+    else:
+        assert lines[-1].startswith("0 "), r.stderr
+        again = tmp_path / "again.csv"
+        assert cli.main(["follow", str(model), str(files[2]), "-o", str(again)]) == 0
+        assert out.read_bytes() == again.read_bytes()
+    assert out.exists() == (leader_ok and not broken_follower)
+
+
 @pytest.mark.parametrize("collecting", [True, False])
 @pytest.mark.parametrize("what", ["follow", "missing input", "inspect"])
 def test_the_command_collects_garbage_once_started_and_leaves_the_collector_as_it_was(

@@ -254,6 +254,7 @@ def _follow_run(args):
     from .compiled import without_blas_probe
     from .follower import FOLLOWER_STATUS
     from .io import check_output, read_leader_stream, write_follower_output_csv
+    from .io.readahead import ReadAhead
     from .model import load
 
     model = load(args.model)
@@ -263,15 +264,30 @@ def _follow_run(args):
         from .io.rosbag2 import check_topic_keys
 
         check_topic_keys(args.topics, model.task.arms, model.scalar_channels)
-    stream = read_leader_stream(
-        args.leader, model.task.leaders, format=args.format, topics=args.topics, stamps=args.stamps
-    )
-    if not str(args.output).lower().endswith(".csv"):
-        _check_bag_output(args, stream)
-    # in its own process the command may skip numba's BLAS probe (its kernels use none): a tenth of
-    # the time of a short stream
-    with without_blas_probe() if getattr(args, "own_process", False) else contextlib.nullcontext():
-        follower = model.follower(settings=settings.follower, recognition=settings.recognition)
+    own = getattr(args, "own_process", False)
+    options = {"format": args.format, "topics": args.topics, "stamps": args.stamps}
+    # in its own process the command reads a CSV stream in a child while it builds the follower (io.readahead:
+    # the read's 0.06 s under the build's 0.2 s), and skips numba's BLAS probe (its kernels use none: a tenth
+    # of the time of a short stream)
+    with ReadAhead(args.leader, model.task.leaders, **options) if own else contextlib.nullcontext() as ahead:
+
+        def read():
+            stream = ahead.result() if own else read_leader_stream(args.leader, model.task.leaders, **options)
+            if not str(args.output).lower().endswith(".csv"):
+                _check_bag_output(args, stream)
+            return stream
+
+        if not (own and ahead.forked):
+            stream = read()
+        try:
+            with without_blas_probe() if own else contextlib.nullcontext():
+                follower = model.follower(settings=settings.follower, recognition=settings.recognition)
+        except CoarmError:
+            if own and ahead.forked:
+                read()  # a bad stream is said first, as where it is read before the follower is built
+            raise
+        if own and ahead.forked:
+            stream = read()
     _start_collecting(args)
     k = len(stream.t)
     start = time.perf_counter()
@@ -873,6 +889,22 @@ def _start_collecting(args):
         gc.enable()
 
 
+def _settle_process(argv):
+    """Process-wide settings for a command in a process of its own, made before NumPy is imported.
+
+    ``coarm follow`` runs no BLAS, but NumPy's OpenBLAS starts a thread per core
+    when it loads, and they spin: 0.03 s of the 0.6 s start-up and 0.1 s of CPU
+    on this 2-core machine. So the command's process asks for one BLAS thread,
+    unless the environment already says how many; with one thread the process
+    may also fork the child that reads its stream (:mod:`coarm.io.readahead`).
+    Nothing is changed once NumPy is in (the setting would not apply), nor for
+    the other commands, whose fits may use BLAS.
+    """
+    command = next((a for a in argv if not a.startswith("-")), None)
+    if command == "follow" and "numpy" not in sys.modules:
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
 def run_console():
     """The ``coarm`` console script and ``python -m coarm``: :func:`console`, then the process ends at once.
 
@@ -885,6 +917,7 @@ def run_console():
     lets through (``--debug``) ends the process the usual way, with its
     traceback.
     """
+    _settle_process(sys.argv[1:])
     status = console()
     try:
         sys.stdout.flush()
