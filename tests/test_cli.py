@@ -205,6 +205,21 @@ def test_follow_in_its_own_process_asks_for_one_blas_thread_before_numpy_loads(a
     assert r.stdout.split() == ["False", threads]
 
 
+def test_an_interrupt_while_the_command_starts_is_one_line_not_a_traceback(tmp_path):
+    # Ctrl-C lands in numba's import (before main() knows the command) about a third of a second in
+    code = (
+        "from coarm import cli\n"
+        "def interrupted():\n"
+        "    raise KeyboardInterrupt\n"
+        "cli.build_parser = interrupted\n"
+        "cli.run_console()\n"
+    )
+    path = os.pathsep.join([str(REPO / "src"), *filter(None, [os.environ.get("PYTHONPATH")])])
+    env = dict(os.environ, PYTHONPATH=path)
+    r = subprocess.run([sys.executable, "-c", code, "follow"], capture_output=True, text=True, env=env, timeout=60)
+    assert r.returncode == 130 and r.stderr == "coarm: interrupted\n" and r.stdout == ""
+
+
 _ORDER_CHECK = """
 import sys
 from coarm import cli, SettingsError

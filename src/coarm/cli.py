@@ -918,7 +918,12 @@ def run_console():
     traceback.
     """
     _settle_process(sys.argv[1:])
-    status = console()
+    try:
+        status = console()
+    except KeyboardInterrupt:
+        # Ctrl-C before main() has a command to say it of: while Python imports what the options need
+        print("coarm: interrupted", file=sys.stderr)
+        status = 130
     try:
         sys.stdout.flush()
         sys.stderr.flush()
