@@ -133,11 +133,13 @@ class ReadAhead:
                 try:
                     buffer = io.BytesIO(data)
                     t, states, lines, origin = (np.load(buffer, allow_pickle=False) for _ in range(4))
-                    self.from_child = True
-                    return LeaderStream(t=t, states=states, leaders=self._leaders, source=os.fspath(path), lines=lines,
-                                        time_origin_ns=int(origin[0]))  # fmt: skip
+                    stream = LeaderStream(t=t, states=states, leaders=self._leaders, source=os.fspath(path),
+                                          lines=lines, time_origin_ns=int(origin[0]))  # fmt: skip
                 except (ValueError, OSError, EOFError, IndexError):
                     pass  # a truncated message: read it here
+                else:
+                    self.from_child = True
+                    return stream
         return read_leader_stream(path, leaders, **options)
 
     def close(self):
