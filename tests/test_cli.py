@@ -240,13 +240,12 @@ print(status, forked, file=sys.stderr)
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the stream is read ahead only on Linux")
 @pytest.mark.parametrize("leader_ok", [True, False])
 @pytest.mark.parametrize("broken_follower", [False, True])
 def test_follow_reads_its_stream_ahead_and_says_the_first_problem_as_before(
     files, tmp_path, leader_ok, broken_follower
 ):
-    # in its own process (one thread) `coarm follow` reads the CSV in a child while it builds the follower:
+    # in its own process (one thread, on Linux) `coarm follow` reads the CSV in a child while it builds the follower:
     # the same output as in-process, and a bad stream is still said before a follower that cannot be built
     _, model, leader = files
     if not leader_ok:
@@ -260,7 +259,8 @@ def test_follow_reads_its_stream_ahead_and_says_the_first_problem_as_before(
     code = _ORDER_CHECK.format(argv=argv, broken_follower=broken_follower)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     lines = r.stderr.strip().splitlines()
-    assert r.returncode == 0 and lines[-1].endswith("[True]"), r.stderr  # the stream was read ahead
+    # the stream was read ahead (on Linux: elsewhere it is read as before, with the same outcome)
+    assert r.returncode == 0 and lines[-1].endswith(f"[{sys.platform.startswith('linux')}]"), r.stderr
     if not leader_ok:
         assert lines[-1].startswith("1 ") and "missing column" in lines[0] and "leader.qw" in lines[0], r.stderr
     elif broken_follower:

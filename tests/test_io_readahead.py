@@ -13,6 +13,7 @@ from coarm import InputError
 from coarm.io import read_leader_stream, write_leader_stream_csv
 from coarm.io.readahead import ReadAhead
 
+#: Where the child is forked: Linux, whose /proc says the process has one thread (elsewhere it reads as before).
 LINUX = sys.platform.startswith("linux")
 
 
@@ -64,12 +65,13 @@ print(forked, ahead.from_child, same, stream.time_origin_ns > 0)
 """
 
 
-@pytest.mark.skipif(not LINUX, reason="the child is forked only on Linux (where /proc says the process has one thread)")
 @pytest.mark.parametrize("epoch", [False, True])
 def test_the_childs_stream_is_the_plain_reads_to_the_last_bit(tmp_path, epoch):
     path = _stream(tmp_path / "leader.csv", epoch=epoch)
-    # forked, and the child's arrays came through the pipe (not the fallback), equal to a plain read's
-    assert _in_one_thread(_COMPARE.format(path=str(path)), tmp_path) == ["True", "True", "True", str(epoch)]
+    # on Linux forked, and the child's arrays came through the pipe (not the fallback); anywhere equal to a
+    # plain read's
+    found = _in_one_thread(_COMPARE.format(path=str(path)), tmp_path)
+    assert found == [str(LINUX), str(LINUX), "True", str(epoch)]
 
 
 @pytest.mark.parametrize(
@@ -119,7 +121,6 @@ def test_it_does_not_fork_a_process_running_other_threads(tmp_path):
         other.join()
 
 
-@pytest.mark.skipif(not LINUX, reason="the child is forked only on Linux")
 def test_a_child_whose_stream_is_not_taken_is_ended_and_reaped(tmp_path):
     path = _stream(tmp_path / "leader.csv")
     code = f"""
@@ -127,11 +128,15 @@ import os
 from coarm.io.readahead import ReadAhead
 with ReadAhead({str(path)!r}, ("left", "right")) as ahead:
     pid = ahead._pid
-try:
-    os.waitpid(pid, os.WNOHANG)
-    print(ahead.forked, "not-reaped")
-except ChildProcessError:
-    print(ahead.forked, "reaped")
+if pid is None:
+    print(ahead.forked, "no-child")
+else:
+    try:
+        os.waitpid(pid, os.WNOHANG)
+        print(ahead.forked, "not-reaped")
+    except ChildProcessError:
+        print(ahead.forked, "reaped")
 ahead.close()
 """
-    assert _in_one_thread(code, tmp_path) == ["True", "reaped"]  # no zombie left behind; closing twice is harmless
+    # no zombie left behind (no child at all where nothing is forked); closing twice is harmless
+    assert _in_one_thread(code, tmp_path) == (["True", "reaped"] if LINUX else ["False", "no-child"])

@@ -253,7 +253,7 @@ def _follow_run(args):
 
     from .compiled import without_blas_probe
     from .follower import FOLLOWER_STATUS
-    from .io import check_output, read_leader_stream, write_follower_output_csv
+    from .io import check_output, write_follower_output_csv
     from .io.readahead import ReadAhead
     from .model import load
 
@@ -269,24 +269,23 @@ def _follow_run(args):
     # in its own process the command reads a CSV stream in a child while it builds the follower (io.readahead:
     # the read's 0.06 s under the build's 0.2 s), and skips numba's BLAS probe (its kernels use none: a tenth
     # of the time of a short stream)
-    with ReadAhead(args.leader, model.task.leaders, **options) if own else contextlib.nullcontext() as ahead:
+    with ReadAhead(args.leader, model.task.leaders, fork=own, **options) as ahead:
 
         def read():
-            stream = ahead.result() if own else read_leader_stream(args.leader, model.task.leaders, **options)
+            stream = ahead.result()
             if not str(args.output).lower().endswith(".csv"):
                 _check_bag_output(args, stream)
             return stream
 
-        if not (own and ahead.forked):
-            stream = read()
+        stream = None if ahead.forked else read()
         try:
             with without_blas_probe() if own else contextlib.nullcontext():
                 follower = model.follower(settings=settings.follower, recognition=settings.recognition)
         except CoarmError:
-            if own and ahead.forked:
+            if stream is None:
                 read()  # a bad stream is said first, as where it is read before the follower is built
             raise
-        if own and ahead.forked:
+        if stream is None:
             stream = read()
     _start_collecting(args)
     k = len(stream.t)

@@ -51,6 +51,9 @@ class ReadAhead:
     path : str or os.PathLike
     leaders : sequence of str
         The model's leader arms.
+    fork : bool
+        Whether it may fork at all (False: :meth:`result` is a plain read, for a
+        program that is not a process of its own).
     **options
         As :func:`coarm.io.read_leader_stream` (``format``, ``stamps``, ...).
 
@@ -58,7 +61,7 @@ class ReadAhead:
     taken (the command failed before it needed it).
     """
 
-    def __init__(self, path, leaders, **options):
+    def __init__(self, path, leaders, fork=True, **options):
         self._call = (path, leaders, options)
         self._pid = None
         self._fd = None
@@ -70,7 +73,7 @@ class ReadAhead:
             return  # result() reads, and says what is wrong with the names
         fmt = options.get("format", "auto")
         plain_csv = fmt in ("auto", "csv", None) and os.fspath(path).lower().endswith(".csv")
-        if not (plain_csv and hasattr(os, "fork") and os.path.isfile(path) and _single_threaded()):
+        if not (fork and plain_csv and hasattr(os, "fork") and os.path.isfile(path) and _single_threaded()):
             return
         r, w = os.pipe()
         try:
@@ -118,7 +121,7 @@ class ReadAhead:
         InputError
             As :func:`coarm.io.read_leader_stream` (always raised by a read in this process).
         """
-        from . import LeaderStream, read_leader_stream
+        from . import read_leader_stream
 
         path, leaders, options = self._call
         if self._pid is not None:
@@ -129,18 +132,25 @@ class ReadAhead:
                     data = f.read()
             finally:
                 _, status = os.waitpid(pid, 0)
-            if os.waitstatus_to_exitcode(status) == _SENT:
-                try:
-                    buffer = io.BytesIO(data)
-                    t, states, lines, origin = (np.load(buffer, allow_pickle=False) for _ in range(4))
-                    stream = LeaderStream(t=t, states=states, leaders=self._leaders, source=os.fspath(path),
-                                          lines=lines, time_origin_ns=int(origin[0]))  # fmt: skip
-                except (ValueError, OSError, EOFError, IndexError):
-                    pass  # a truncated message: read it here
-                else:
-                    self.from_child = True
-                    return stream
+            stream = self._received(data) if os.waitstatus_to_exitcode(status) == _SENT else None
+            if stream is not None:
+                self.from_child = True
+                return stream
         return read_leader_stream(path, leaders, **options)
+
+    def _received(self, data):
+        """The stream in the child's message, or None for a message cut short."""
+        from . import LeaderStream
+
+        buffer = io.BytesIO(data)
+        try:
+            t, states, lines, origin = (np.load(buffer, allow_pickle=False) for _ in range(4))
+        except (ValueError, OSError, EOFError):
+            return None
+        if origin.shape != (1,):
+            return None
+        return LeaderStream(t=t, states=states, leaders=self._leaders, source=os.fspath(self._call[0]), lines=lines,
+                            time_origin_ns=int(origin[0]))  # fmt: skip
 
     def close(self):
         """Kill a child whose stream was not taken, and reap it."""
